@@ -1,0 +1,54 @@
+"""Exceptions raised by facemorph. Every error a user can cause derives from :class:`FacemorphError`."""
+
+from __future__ import annotations
+
+__all__ = [
+    "FacemorphError",
+    "MeshError",
+    "InvertedElementError",
+    "FileFormatError",
+    "MissingDependencyError",
+]
+
+
+class FacemorphError(Exception):
+    """Base class of facemorph's errors."""
+
+
+class MeshError(FacemorphError, ValueError):
+    """An inconsistent mesh, or an operation that does not apply to it."""
+
+
+class InvertedElementError(MeshError):
+    """One or more elements have det J <= 0; ``elements`` holds their EX identifiers."""
+
+    def __init__(self, message: str, elements=()):
+        super().__init__(message)
+        self.elements = list(elements)
+
+
+class FileFormatError(FacemorphError, ValueError):
+    """A malformed or unsupported file. The message names the file, the line (when known) and the reason."""
+
+    def __init__(self, path, line: int | None, reason: str):
+        self.path = str(path)
+        self.line = line
+        self.reason = reason
+        where = f"{self.path}:{line}" if line is not None else self.path
+        super().__init__(f"{where}: {reason}")
+
+
+class MissingDependencyError(FacemorphError, ImportError):
+    """An optional dependency is needed by the feature in use; the message says what to install."""
+
+
+def require(module: str, extra: str, feature: str):
+    """Import an optional dependency or raise :class:`MissingDependencyError` saying how to install it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise MissingDependencyError(
+            f"{feature} needs the optional dependency {module!r}: pip install 'facemorph[{extra}]'"
+        ) from exc

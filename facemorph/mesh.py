@@ -1,0 +1,602 @@
+"""Cubic Hermite (and multilinear) meshes as batched tensors.
+
+A :class:`HermiteMesh` is nodal parameters ``u`` of shape ``(..., P, 3)`` (any leading batch shape, e.g.
+subjects) plus a topology shared by the batch. The topology's centre is the *element DOF map*
+(``DESIGN.md`` §3): element-local DOFs are a linear map of the global parameters,
+
+    X_e[l] = Σ_j dof_coef[e, l, j] · u[dof_index[e, l, j]],
+
+stored padded to ``J`` terms per row (``J`` is 1 for plain node sharing, more for general maps such as
+``d/ds1+d/ds2``; unused terms have coefficient 0). Node sharing, derivative versions, labels mapped to zero,
+general maps and scale factors are all just entries of this one map.
+
+This module imports torch and numpy only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from dataclasses import dataclass, field
+from typing import Iterable, NamedTuple, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from . import hermite
+from .errors import InvertedElementError, MeshError
+
+__all__ = ["MeshGroup", "Marker", "HermiteMesh", "FACE_NAMES", "face_xi", "InvertedReport"]
+
+#: Hex faces in the order of an element's ``Faces:`` list in EX files (1-based).
+FACE_NAMES = {1: "xi1=0", 2: "xi1=1", 3: "xi2=0", 4: "xi2=1", 5: "xi3=0", 6: "xi3=1"}
+
+_FIRST = {1: [(1,)], 2: [(1, 0), (0, 1)], 3: [(1, 0, 0), (0, 1, 0), (0, 0, 1)]}
+
+
+@dataclass
+class MeshGroup:
+    """A named group: element indices, faces as ``(element index, face number 1..6)`` rows, node indices.
+
+    Indices are positions in the mesh's arrays (not EX identifiers). For a 2-D (surface) mesh a face row is
+    ``(element index, 0)``: the element itself.
+    """
+
+    elements: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    def __post_init__(self) -> None:
+        self.elements = np.unique(np.asarray(self.elements, dtype=np.int64).reshape(-1))
+        faces = np.asarray(self.faces, dtype=np.int64).reshape(-1, 2)
+        self.faces = np.unique(faces, axis=0) if len(faces) else faces
+        self.nodes = np.unique(np.asarray(self.nodes, dtype=np.int64).reshape(-1))
+
+    def sizes(self) -> dict[str, int]:
+        return {"elements": int(len(self.elements)), "faces": int(len(self.faces)), "nodes": int(len(self.nodes))}
+
+
+@dataclass
+class Marker:
+    """A named material point: element index and ξ (``(dim,)``)."""
+
+    name: str
+    element: int
+    xi: np.ndarray
+
+
+class InvertedReport(NamedTuple):
+    """Result of :meth:`HermiteMesh.inverted_elements`."""
+
+    elements: np.ndarray  # indices of elements with det J <= 0 at a sample point
+    element_ids: np.ndarray  # their EX identifiers
+    min_jacobian: np.ndarray  # (E,) minimum sampled det J per element
+
+
+def face_xi(face: int, uv: Tensor) -> Tensor:
+    """Map face coordinates ``uv`` ``(..., 2)`` of hex face ``face`` (1..6) to element ξ ``(..., 3)``.
+
+    The two free directions keep their order (e.g. face 3, ξ₂ = 0, has ``(u, v) = (ξ₁, ξ₃)``).
+    """
+    if face not in FACE_NAMES:
+        raise ValueError(f"face number must be 1..6, got {face}")
+    d, v = divmod(face - 1, 2)
+    cols = [uv[..., 0], uv[..., 1]]
+    cols.insert(d, torch.full_like(uv[..., 0], float(v)))
+    return torch.stack(cols, dim=-1)
+
+
+def _as_long(x, device) -> Tensor:
+    return torch.as_tensor(np.asarray(x) if not isinstance(x, Tensor) else x, dtype=torch.long, device=device)
+
+
+class HermiteMesh:
+    """A batched cubic Hermite / multilinear mesh with a shared topology.
+
+    Args:
+        params: ``(..., P, 3)`` global nodal parameters (mm), one row per (node, value label, version).
+        basis: per ξ direction ``"hermite"`` or ``"linear"``; ``len(basis)`` is the element dimension
+            (2: surface, 3: volume).
+        dof_index: ``(E, L, J)`` long, rows of ``params`` feeding element-local DOF ``l`` (node-major,
+            ``l = n * n_labels + k``, local node ``n = i₁ + 2 i₂ + 4 i₃``, label ``k = k₁ + 2 k₂ + 4 k₃``).
+        dof_coef: ``(E, L, J)`` coefficients (scale factors, signs, 0 for unused terms / ``zero`` labels).
+        element_nodes: ``(E, 2**dim)`` node indices of each element's local nodes (topology, faces).
+        node_ids: ``(Nn,)`` EX node identifiers; default ``1..Nn``.
+        param_node, param_label, param_version: ``(P,)`` node index, label index k (0..7) and version
+            (1-based) of every parameter row. Default: 8 labels × 1 version per node, node-major.
+        element_ids: ``(E,)`` EX element identifiers; default ``1..E``.
+        groups: named :class:`MeshGroup` s.
+        markers: named material points.
+        datapoints: optional ``(M, 3)`` data point coordinates kept with the mesh (EX ``datapoints``).
+        datapoint_ids: their identifiers.
+
+    Raises:
+        MeshError: inconsistent shapes or indices out of range.
+
+    Example:
+        >>> from facemorph.builders import box_mesh
+        >>> m = box_mesh((2, 1, 1), size=(2.0, 1.0, 1.0))
+        >>> float(m.volume())
+        2.0
+    """
+
+    def __init__(
+        self,
+        params: Tensor,
+        basis: Sequence[str],
+        dof_index,
+        dof_coef,
+        element_nodes,
+        node_ids=None,
+        param_node=None,
+        param_label=None,
+        param_version=None,
+        element_ids=None,
+        groups: dict[str, MeshGroup] | None = None,
+        markers: Sequence[Marker] | None = None,
+        datapoints=None,
+        datapoint_ids=None,
+    ) -> None:
+        if not isinstance(params, Tensor):
+            params = torch.as_tensor(np.asarray(params), dtype=torch.float64)
+        if params.dim() < 2 or params.shape[-1] != 3:
+            raise MeshError(f"params must have shape (..., P, 3), got {tuple(params.shape)}")
+        self.basis = tuple(basis)
+        for k in self.basis:
+            if k not in hermite.BASIS_KINDS:
+                raise MeshError(f"unknown basis kind {k!r}; expected one of {sorted(hermite.BASIS_KINDS)}")
+        if len(self.basis) not in (1, 2, 3):
+            raise MeshError(f"element dimension must be 1, 2 or 3, got {len(self.basis)}")
+        dev = params.device
+        self.params = params
+        self.dof_index = _as_long(dof_index, dev)
+        self.dof_coef = torch.as_tensor(
+            dof_coef if isinstance(dof_coef, Tensor) else np.asarray(dof_coef), dtype=params.dtype, device=dev
+        )
+        if self.dof_index.dim() == 2:
+            self.dof_index = self.dof_index[..., None]
+            self.dof_coef = self.dof_coef[..., None]
+        E, L = self.dof_index.shape[:2]
+        if self.dof_coef.shape != self.dof_index.shape:
+            raise MeshError(f"dof_coef shape {tuple(self.dof_coef.shape)} != dof_index {tuple(self.dof_index.shape)}")
+        if L != self.n_local:
+            raise MeshError(f"basis {self.basis} has {self.n_local} local DOFs, dof_index has {L}")
+        P = params.shape[-2]
+        if E and (int(self.dof_index.min()) < 0 or int(self.dof_index.max()) >= P):
+            raise MeshError(f"dof_index out of range [0, {P})")
+        self.element_nodes = np.asarray(element_nodes, dtype=np.int64).reshape(E, 2 ** self.dim)
+        n_nodes = int(self.element_nodes.max()) + 1 if E else 0
+        self.node_ids = np.arange(1, n_nodes + 1, dtype=np.int64) if node_ids is None else np.asarray(node_ids, np.int64)
+        if E and self.element_nodes.max() >= len(self.node_ids):
+            raise MeshError("element_nodes refers to nodes beyond node_ids")
+        if param_node is None:
+            nl = len(hermite.label_multi_indices(self.basis))
+            param_node = np.repeat(np.arange(P // nl), nl)
+            param_label = np.tile([hermite.label_index(m) for m in hermite.label_multi_indices(self.basis)], P // nl)
+        self.param_node = np.asarray(param_node, dtype=np.int64)
+        self.param_label = np.asarray(param_label, dtype=np.int64)
+        self.param_version = (
+            np.ones(P, dtype=np.int64) if param_version is None else np.asarray(param_version, dtype=np.int64)
+        )
+        for name, arr in (("param_node", self.param_node), ("param_label", self.param_label), ("param_version", self.param_version)):
+            if arr.shape != (P,):
+                raise MeshError(f"{name} must have shape ({P},), got {arr.shape}")
+        self.element_ids = np.arange(1, E + 1, dtype=np.int64) if element_ids is None else np.asarray(element_ids, np.int64)
+        if self.element_ids.shape != (E,):
+            raise MeshError(f"element_ids must have shape ({E},), got {self.element_ids.shape}")
+        self.groups: dict[str, MeshGroup] = dict(groups or {})
+        self.markers: list[Marker] = list(markers or [])
+        self.datapoints = None if datapoints is None else np.asarray(datapoints, dtype=np.float64).reshape(-1, 3)
+        self.datapoint_ids = (
+            None
+            if self.datapoints is None
+            else (np.arange(1, len(self.datapoints) + 1) if datapoint_ids is None else np.asarray(datapoint_ids, np.int64))
+        )
+
+    # ------------------------------------------------------------------ structure
+    @property
+    def dim(self) -> int:
+        """Element dimension (number of ξ directions)."""
+        return len(self.basis)
+
+    @property
+    def n_labels(self) -> int:
+        """Value labels per local node of the basis (8 tricubic, 4 bicubic, 1 multilinear)."""
+        return len(hermite.label_multi_indices(self.basis))
+
+    @property
+    def n_local(self) -> int:
+        """Element-local DOFs per coordinate: ``2**dim * n_labels``."""
+        return 2**self.dim * self.n_labels
+
+    @property
+    def n_elements(self) -> int:
+        return int(self.dof_index.shape[0])
+
+    @property
+    def n_nodes(self) -> int:
+        return int(len(self.node_ids))
+
+    @property
+    def n_params(self) -> int:
+        return int(self.params.shape[-2])
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.params.shape[:-2]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.params.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.params.device
+
+    def basis_name(self) -> str:
+        """The EX basis description, e.g. ``c.Hermite*c.Hermite*c.Hermite``."""
+        return "*".join(hermite.BASIS_KINDS[k] for k in self.basis)
+
+    def with_params(self, params: Tensor) -> "HermiteMesh":
+        """Same topology, new parameters ``(..., P, 3)`` (cheap: topology arrays are shared, not copied)."""
+        if params.shape[-2:] != (self.n_params, 3):
+            raise MeshError(f"params must have shape (..., {self.n_params}, 3), got {tuple(params.shape)}")
+        new = object.__new__(HermiteMesh)
+        new.__dict__.update(self.__dict__)
+        new.params = params
+        if params.dtype != self.dof_coef.dtype or params.device != self.dof_coef.device:
+            new.dof_coef = self.dof_coef.to(dtype=params.dtype, device=params.device)
+            new.dof_index = self.dof_index.to(device=params.device)
+        new.groups = dict(self.groups)
+        new.markers = list(self.markers)
+        return new
+
+    def to(self, device=None, dtype: torch.dtype | None = None) -> "HermiteMesh":
+        """Move parameters (and the DOF map) to ``device`` / ``dtype``."""
+        return self.with_params(self.params.to(device=device, dtype=dtype))
+
+    def same_topology(self, other: "HermiteMesh") -> bool:
+        """Whether ``other`` has the same basis, element DOF map and element nodes."""
+        return (
+            self.basis == other.basis
+            and self.dof_index.shape == other.dof_index.shape
+            and self.n_params == other.n_params
+            and bool(torch.equal(self.dof_index.cpu(), other.dof_index.cpu()))
+            and bool(torch.allclose(self.dof_coef.cpu().double(), other.dof_coef.cpu().double()))
+            and np.array_equal(self.element_nodes, other.element_nodes)
+        )
+
+    def check_same_topology(self, other: "HermiteMesh", what: str = "meshes") -> None:
+        """Raise :class:`MeshError` unless ``other`` has the same topology."""
+        if not self.same_topology(other):
+            raise MeshError(
+                f"{what} have different topology: {self.n_elements} elements/{self.n_params} parameters "
+                f"({self.basis_name()}) vs {other.n_elements}/{other.n_params} ({other.basis_name()})"
+            )
+
+    def param_rows(self, node_ids=None, labels: Iterable[int] | None = None) -> np.ndarray:
+        """Rows of ``params`` for the given EX node identifiers and/or label indices (all versions)."""
+        mask = np.ones(self.n_params, dtype=bool)
+        if node_ids is not None:
+            idx = np.searchsorted(self.node_ids, np.asarray(node_ids))
+            sorter = np.argsort(self.node_ids)
+            idx = sorter[np.searchsorted(self.node_ids, np.asarray(node_ids), sorter=sorter)]
+            mask &= np.isin(self.param_node, idx)
+        if labels is not None:
+            mask &= np.isin(self.param_label, np.asarray(list(labels)))
+        return np.nonzero(mask)[0]
+
+    def element_index(self, element_ids) -> np.ndarray:
+        """Positions of EX element identifiers; raises :class:`MeshError` for unknown ones."""
+        ids = np.asarray(element_ids, dtype=np.int64)
+        sorter = np.argsort(self.element_ids)
+        pos = np.searchsorted(self.element_ids, ids, sorter=sorter).clip(0, len(ids) and self.n_elements - 1)
+        idx = sorter[pos] if self.n_elements else pos
+        bad = ids[self.element_ids[idx] != ids] if self.n_elements else ids
+        if len(bad):
+            raise MeshError(f"unknown element identifiers: {bad[:10].tolist()}")
+        return idx
+
+    # ------------------------------------------------------------------ DOF map
+    def element_dofs(self, params: Tensor | None = None) -> Tensor:
+        """Element-local DOFs ``(..., E, L, 3)`` from the DOF map."""
+        u = self.params if params is None else params
+        g = u[..., self.dof_index, :]  # (..., E, L, J, 3)
+        return (g * self.dof_coef[..., None]).sum(-2)
+
+    def dof_matrix(self) -> Tensor:
+        """The element DOF map as one sparse COO matrix ``(E*L, P)``: ``X_e.reshape(-1, 3) = M @ u``."""
+        E, L, J = self.dof_index.shape
+        rows = torch.arange(E * L, device=self.device).repeat_interleave(J)
+        cols = self.dof_index.reshape(-1)
+        vals = self.dof_coef.reshape(-1)
+        keep = vals != 0
+        return torch.sparse_coo_tensor(
+            torch.stack([rows[keep], cols[keep]]), vals[keep], (E * L, self.n_params)
+        ).coalesce()
+
+    # ------------------------------------------------------------------ evaluation
+    def _check_points(self, elements: Tensor, xi: Tensor) -> tuple[Tensor, Tensor]:
+        elements = torch.as_tensor(elements, device=self.device)
+        if elements.dtype not in (torch.int32, torch.int64):
+            raise MeshError(f"element indices must be integers, got {elements.dtype}")
+        xi = torch.as_tensor(xi, dtype=self.dtype, device=self.device)
+        if xi.shape[-1] != self.dim or xi.shape[:-1] != elements.shape:
+            raise MeshError(
+                f"xi must have shape (*, N, {self.dim}) matching elements (*, N); got xi {tuple(xi.shape)}, "
+                f"elements {tuple(elements.shape)}"
+            )
+        if elements.numel() and (int(elements.min()) < 0 or int(elements.max()) >= self.n_elements):
+            raise MeshError(f"element indices out of range [0, {self.n_elements})")
+        return elements.long(), xi
+
+    def evaluate(
+        self,
+        elements: Tensor,
+        xi: Tensor,
+        derivs: Sequence[Sequence[int]] | None = None,
+        params: Tensor | None = None,
+        chunk: int = 1 << 16,
+    ) -> Tensor:
+        """Evaluate x or its ξ-derivatives at material points.
+
+        Args:
+            elements: ``(N,)`` element indices shared by the batch, or ``(..., N)`` matching the batch shape.
+            xi: ``(N, dim)`` or ``(..., N, dim)`` local coordinates.
+            derivs: ξ-derivative multi-indices; ``None`` gives positions only and drops the ``M`` axis.
+            params: optional parameters ``(..., P, 3)`` to use instead of ``self.params``.
+            chunk: points per chunk (bounds memory; autograd works across chunks).
+
+        Returns:
+            ``(..., N, M, 3)`` (or ``(..., N, 3)`` when ``derivs`` is None).
+        """
+        elements, xi = self._check_points(elements, xi)
+        u = self.params if params is None else params
+        squeeze = derivs is None
+        derivs = [(0,) * self.dim] if derivs is None else [tuple(a) for a in derivs]
+        X = self.element_dofs(u)  # (..., E, L, 3)
+        batch = X.shape[:-3]
+        shared = elements.dim() == 1
+        if shared:
+            # Fold batch and coordinates together: one batched matmul for all subjects.
+            Xf = X.movedim(-3, 0).movedim(-2, 1).reshape(self.n_elements, self.n_local, -1)  # (E, L, B*3)
+            outs = []
+            for s in range(0, max(len(elements), 1), chunk):
+                e, x = elements[s : s + chunk], xi[s : s + chunk]
+                B = hermite.tensor_basis(self.basis, x, derivs)  # (n, M, L)
+                outs.append(torch.bmm(B, Xf[e]))  # (n, M, B*3)
+            out = torch.cat(outs, 0) if outs else Xf.new_zeros(0, len(derivs), Xf.shape[-1])
+            out = out.reshape(len(elements), len(derivs), -1, 3).permute(2, 0, 1, 3)
+            out = out.reshape(*batch, len(elements), len(derivs), 3)
+        else:
+            if elements.shape[:-1] != batch:
+                raise MeshError(f"batched elements {tuple(elements.shape)} do not match batch {tuple(batch)}")
+            Xb = X.reshape(-1, self.n_elements, self.n_local, 3)
+            eb = elements.reshape(Xb.shape[0], -1)
+            xb = xi.reshape(Xb.shape[0], -1, self.dim)
+            bidx = torch.arange(Xb.shape[0], device=self.device)[:, None]
+            outs = []
+            for s in range(0, max(eb.shape[1], 1), chunk):
+                B = hermite.tensor_basis(self.basis, xb[:, s : s + chunk], derivs)  # (b, n, M, L)
+                outs.append(torch.einsum("bnml,bnlc->bnmc", B, Xb[bidx, eb[:, s : s + chunk]]))
+            out = torch.cat(outs, 1).reshape(*batch, elements.shape[-1], len(derivs), 3)
+        return out[..., 0, :] if squeeze else out
+
+    def dx_dxi(self, elements: Tensor, xi: Tensor, params: Tensor | None = None) -> Tensor:
+        """∂x/∂ξ as ``(..., N, 3, dim)`` (column i is ∂x/∂ξ_i)."""
+        return self.evaluate(elements, xi, _FIRST[self.dim], params=params).transpose(-1, -2)
+
+    def jacobian(self, elements: Tensor, xi: Tensor, params: Tensor | None = None) -> Tensor:
+        """det(∂x/∂ξ) ``(..., N)`` for a volume mesh (for a surface mesh: the area element ‖x,₁ × x,₂‖)."""
+        return _measure(self.dx_dxi(elements, xi, params))
+
+    def deformation_gradient(self, reference: "HermiteMesh", elements: Tensor, xi: Tensor) -> Tensor:
+        """F = (∂x/∂ξ)(∂X/∂ξ)⁻¹ ``(..., N, 3, 3)`` of this mesh against ``reference`` (same topology)."""
+        if self.dim != 3:
+            raise MeshError("the deformation gradient needs a volume (3-D) mesh")
+        self.check_same_topology(reference)
+        dX = reference.dx_dxi(elements, xi)
+        dx = self.dx_dxi(elements, xi)
+        return torch.linalg.solve(dX.transpose(-1, -2), dx.transpose(-1, -2)).transpose(-1, -2)
+
+    # ------------------------------------------------------------------ integrals
+    def _gauss_first(self, order: int) -> tuple[Tensor, Tensor]:
+        return _gauss_basis(self.basis, order, self.dtype, str(self.device))
+
+    def element_volumes(self, order: int = 5, params: Tensor | None = None) -> Tensor:
+        """∫ det(∂x/∂ξ) dξ per element ``(..., E)`` by a tensor Gauss rule (exact for tricubic at order 5).
+
+        For a surface mesh this is the element area.
+        """
+        dB, w = self._gauss_first(order)  # (G, d, L), (G,)
+        X = self.element_dofs(params)
+        J = torch.einsum("gil,...elc->...egci", dB, X)  # (..., E, G, 3, d)
+        return (_measure(J) * w).sum(-1)
+
+    def volume(self, order: int = 5, params: Tensor | None = None) -> Tensor:
+        """Total volume ``(...)`` in mm³ (area in mm² for a surface mesh)."""
+        return self.element_volumes(order, params).sum(-1)
+
+    def sample_grid(self, n: int = 6, include_boundary: bool = False) -> Tensor:
+        """A tensor grid of ξ sample points ``(n**dim, dim)``: cell centres, or with the boundary included."""
+        t = (
+            torch.linspace(0, 1, n, dtype=self.dtype, device=self.device)
+            if include_boundary
+            else (torch.arange(n, dtype=self.dtype, device=self.device) + 0.5) / n
+        )
+        g = torch.meshgrid(*([t] * self.dim), indexing="ij")
+        return torch.stack([x.permute(*reversed(range(self.dim))).reshape(-1) for x in g], -1)
+
+    def min_jacobians(self, n: int = 6, params: Tensor | None = None) -> Tensor:
+        """Minimum sampled det J per element ``(..., E)`` over an ``n``-per-direction grid of cell centres.
+
+        Cell centres avoid the element boundary on purpose: a collapsed apex element (scaffoldmaker's sphere
+        shell) has det J = 0 on its collapsed edge and is not inverted.
+        """
+        xi = self.sample_grid(n)
+        G = xi.shape[0]
+        dB = hermite.tensor_basis(self.basis, xi, _FIRST[self.dim])  # (G, d, L)
+        X = self.element_dofs(params)
+        J = torch.einsum("gil,...elc->...egci", dB, X)
+        return _measure(J).amin(-1) if G else X.new_zeros(X.shape[:-2])
+
+    def inverted_elements(self, n: int = 6, params: Tensor | None = None) -> InvertedReport:
+        """Elements with det J <= 0 at any of ``n**3`` sample points (any subject of a batch)."""
+        mj = self.min_jacobians(n, params).detach()
+        mj_all = mj.reshape(-1, self.n_elements).amin(0).cpu().numpy() if mj.numel() else np.zeros(0)
+        bad = np.nonzero(mj_all <= 0)[0]
+        return InvertedReport(bad, self.element_ids[bad], mj_all)
+
+    def check_inverted(self, n: int = 6, params: Tensor | None = None) -> None:
+        """Raise :class:`InvertedElementError` naming every inverted element."""
+        if self.dim != 3:
+            return
+        rep = self.inverted_elements(n, params)
+        if len(rep.elements):
+            ids = rep.element_ids.tolist()
+            raise InvertedElementError(
+                f"{len(ids)} inverted element(s) (det J <= 0), identifiers {ids[:20]}"
+                f"{' ...' if len(ids) > 20 else ''}; minimum det J {rep.min_jacobian.min():.6g}",
+                elements=ids,
+            )
+
+    # ------------------------------------------------------------------ faces
+    def face_nodes(self, face: int) -> np.ndarray:
+        """Local node numbers (0-based) on hex face ``face`` (1..6), in face order (u fastest)."""
+        d, v = divmod(face - 1, 2)
+        return np.array([n for n in range(8) if (n >> d) & 1 == v])
+
+    def external_faces(self) -> np.ndarray:
+        """Faces used by exactly one element: ``(F, 2)`` rows ``(element index, face number)``.
+
+        Faces are matched by their corner nodes; faces collapsed to an edge or a point (fewer than three
+        distinct corner nodes) are never external.
+        """
+        if self.dim == 2:
+            return np.stack([np.arange(self.n_elements), np.zeros(self.n_elements, np.int64)], 1)
+        if self.dim != 3:
+            raise MeshError("external faces need a 2-D or 3-D mesh")
+        keys: dict[tuple, list] = {}
+        for f in range(1, 7):
+            corners = self.element_nodes[:, self.face_nodes(f)]
+            for e in range(self.n_elements):
+                c = corners[e]
+                if len(set(c.tolist())) < 3:
+                    continue
+                keys.setdefault(tuple(sorted(c.tolist())), []).append((e, f))
+        ext = [v[0] for v in keys.values() if len(v) == 1]
+        ext.sort()
+        return np.array(ext, dtype=np.int64).reshape(-1, 2)
+
+    def faces_of(self, group: str | None = None) -> np.ndarray:
+        """Faces of a named group, or the external faces when ``group`` is None."""
+        if group is None:
+            return self.external_faces()
+        if group not in self.groups:
+            raise MeshError(f"no group {group!r}; groups are {sorted(self.groups)}")
+        faces = self.groups[group].faces
+        if len(faces) == 0 and self.dim == 2 and len(self.groups[group].elements):
+            els = self.groups[group].elements
+            faces = np.stack([els, np.zeros_like(els)], 1)
+        if len(faces) == 0:
+            raise MeshError(f"group {group!r} has no faces")
+        return faces
+
+    def face_points(self, faces: np.ndarray, uv: Tensor) -> tuple[Tensor, Tensor]:
+        """Element indices ``(F*n,)`` and ξ ``(F*n, dim)`` of face coordinates ``uv`` ``(n, 2)`` on each face."""
+        faces = np.asarray(faces, dtype=np.int64).reshape(-1, 2)
+        uv = torch.as_tensor(uv, dtype=self.dtype, device=self.device)
+        n = uv.shape[0]
+        if self.dim == 2:
+            xi = uv.expand(len(faces), n, 2)
+        else:
+            xi_by_face = torch.stack([face_xi(f, uv) for f in range(1, 7)])  # (6, n, 3)
+            xi = xi_by_face[torch.as_tensor(faces[:, 1] - 1, device=self.device)]
+        el = torch.as_tensor(faces[:, 0], device=self.device).repeat_interleave(n)
+        return el, xi.reshape(-1, self.dim)
+
+    def tessellate(self, group: str | None = None, resolution: int = 4, faces: np.ndarray | None = None) -> "Tessellation":
+        """Triangulate faces (a group's, the given ones, or the external faces) on a ``resolution`` grid.
+
+        Returns a :class:`Tessellation`: vertices ``(..., V, 3)``, triangles ``(T, 3)``, and for every vertex
+        its element index, face number and ξ. Vertices are per face (not merged across faces).
+        """
+        faces = self.faces_of(group) if faces is None else np.asarray(faces, np.int64).reshape(-1, 2)
+        r = int(resolution)
+        if r < 1:
+            raise ValueError("resolution must be >= 1")
+        t = torch.linspace(0, 1, r + 1, dtype=self.dtype, device=self.device)
+        gu, gv = torch.meshgrid(t, t, indexing="xy")  # u fastest
+        uv = torch.stack([gu.reshape(-1), gv.reshape(-1)], -1)
+        el, xi = self.face_points(faces, uv)
+        verts = self.evaluate(el, xi)
+        q = np.arange((r + 1) ** 2).reshape(r + 1, r + 1)  # [v, u]
+        a, b, c, d = q[:-1, :-1].ravel(), q[:-1, 1:].ravel(), q[1:, :-1].ravel(), q[1:, 1:].ravel()
+        tri1 = np.stack([np.stack([a, b, d], 1), np.stack([a, d, c], 1)], 1).reshape(-1, 3)
+        tris = (tri1[None] + (np.arange(len(faces)) * (r + 1) ** 2)[:, None, None]).reshape(-1, 3)
+        # Orient triangles outward: (u, v) order is right-handed outward for faces 2, 3, 6 (and 2-D elements).
+        flip = np.isin(faces[:, 1], [1, 4, 5])
+        tf = tris.reshape(len(faces), -1, 3)
+        tf[flip] = tf[flip][..., [0, 2, 1]]
+        return Tessellation(verts, tf.reshape(-1, 3), el, torch.as_tensor(faces[:, 1]).repeat_interleave(len(uv)), xi)
+
+    def describe(self) -> dict:
+        """A summary dictionary (what ``facemorph info --json`` prints)."""
+        with torch.no_grad():
+            p = self.params.reshape(-1, self.n_params, 3)[0]
+            m = self.with_params(p)
+            vol = float(m.volume()) if self.n_elements else 0.0
+            minj = float(m.min_jacobians().min()) if self.n_elements else float("nan")
+            # Bounding box of the geometry: sampled on the element grid (nodes alone miss bulging faces).
+            xi = m.sample_grid(4, include_boundary=True)
+            el = torch.arange(self.n_elements, device=self.device).repeat_interleave(len(xi))
+            pts = m.evaluate(el, xi.repeat(self.n_elements, 1)) if self.n_elements else p[:0]
+            bbox = [pts.amin(0).tolist(), pts.amax(0).tolist()] if len(pts) else [[0, 0, 0], [0, 0, 0]]
+        return {
+            "elements": self.n_elements,
+            "nodes": self.n_nodes,
+            "parameters": self.n_params,
+            "dimension": self.dim,
+            "basis": self.basis_name(),
+            "groups": {k: g.sizes() for k, g in sorted(self.groups.items())},
+            "markers": len(self.markers),
+            "datapoints": 0 if self.datapoints is None else len(self.datapoints),
+            "measure": "volume" if self.dim == 3 else "area",
+            "volume": vol,
+            "min_jacobian": minj,
+            "bbox": bbox,
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"HermiteMesh({self.n_elements} elements, {self.n_nodes} nodes, {self.n_params} parameters, "
+            f"{self.basis_name()}, batch {tuple(self.batch_shape)}, groups {sorted(self.groups)})"
+        )
+
+
+class Tessellation(NamedTuple):
+    """Triangulated faces: per-vertex material coordinates kept for data transfer and projection seeds."""
+
+    vertices: Tensor  # (..., V, 3)
+    triangles: np.ndarray  # (T, 3)
+    elements: Tensor  # (V,)
+    faces: Tensor  # (V,)
+    xi: Tensor  # (V, dim)
+
+
+def _measure(J: Tensor) -> Tensor:
+    """det of ``(..., 3, 3)``; area element of ``(..., 3, 2)``; length of ``(..., 3, 1)``."""
+    d = J.shape[-1]
+    if d == 3:
+        return torch.linalg.det(J)
+    if d == 2:
+        return torch.linalg.cross(J[..., 0], J[..., 1], dim=-1).norm(dim=-1)
+    return J[..., 0].norm(dim=-1)
+
+
+@functools.lru_cache(maxsize=32)
+def _gauss_basis(basis: tuple[str, ...], order: int, dtype: torch.dtype, device: str) -> tuple[Tensor, Tensor]:
+    """First-derivative basis ``(G, d, L)`` and weights ``(G,)`` at the Gauss points, built once."""
+    pts, w = hermite.gauss_rule(len(basis), order, dtype, device)
+    return hermite.tensor_basis(basis, pts, _FIRST[len(basis)]), w
