@@ -145,7 +145,7 @@ def tensor_basis(
     Example:
         >>> b = tensor_basis(("hermite",) * 3, torch.rand(5, 3, dtype=torch.float64), [(0, 0, 0), (1, 0, 0)])
         >>> b.shape
-        torch.Size([5, 2, 512])
+        torch.Size([5, 2, 64])
     """
     basis = tuple(basis)
     d = len(basis)

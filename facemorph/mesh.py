@@ -313,7 +313,7 @@ class HermiteMesh:
         vals = self.dof_coef.reshape(-1)
         keep = vals != 0
         return torch.sparse_coo_tensor(
-            torch.stack([rows[keep], cols[keep]]), vals[keep], (E * L, self.n_params)
+            torch.stack([rows[keep], cols[keep]]), vals[keep], (E * L, self.n_params), check_invariants=False
         ).coalesce()
 
     # ------------------------------------------------------------------ evaluation
