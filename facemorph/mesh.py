@@ -316,6 +316,51 @@ class HermiteMesh:
             torch.stack([rows[keep], cols[keep]]), vals[keep], (E * L, self.n_params), check_invariants=False
         ).coalesce()
 
+    def basis_matrix(
+        self,
+        elements: Tensor,
+        xi: Tensor,
+        derivs: Sequence[Sequence[int]] | None = None,
+        layout: torch.layout = torch.sparse_csr,
+        chunk: int = 1 << 16,
+    ) -> Tensor:
+        """The fixed linear map from parameters to values at material points: A = (basis rows) × (DOF map).
+
+        Args:
+            elements: ``(N,)`` element indices; xi: ``(N, dim)``.
+            derivs: multi-indices; rows are point-major ``n * M + m`` (default: values only, ``M = 1``).
+            layout: ``torch.sparse_csr`` (default) or ``torch.sparse_coo``.
+
+        Returns:
+            sparse ``(N * M, P)``; ``A @ params`` (params ``(P, 3)``) equals ``evaluate(...).reshape(-1, 3)``.
+            Build it once for fixed points (projections, Gauss points) and reuse it.
+        """
+        elements, xi = self._check_points(elements, xi)
+        if elements.dim() != 1:
+            raise MeshError("basis_matrix takes shared points (N,); build one per subject for batched points")
+        derivs = [(0,) * self.dim] if derivs is None else [tuple(a) for a in derivs]
+        M, L, J = len(derivs), self.n_local, self.dof_index.shape[-1]
+        rows_all, cols_all, vals_all = [], [], []
+        for s in range(0, len(elements), chunk):
+            e = elements[s : s + chunk]
+            n = len(e)
+            B = hermite.tensor_basis(self.basis, xi[s : s + chunk], derivs)  # (n, M, L)
+            vals = B[..., None] * self.dof_coef[e][:, None]  # (n, M, L, J)
+            cols = self.dof_index[e][:, None].expand(n, M, L, J)
+            rows = (torch.arange(n * M, device=self.device) + s * M).reshape(n, M, 1, 1).expand(n, M, L, J)
+            keep = vals != 0
+            rows_all.append(rows[keep])
+            cols_all.append(cols[keep])
+            vals_all.append(vals[keep])
+        N = len(elements)
+        A = torch.sparse_coo_tensor(
+            torch.stack([torch.cat(rows_all), torch.cat(cols_all)]) if rows_all else torch.zeros(2, 0, dtype=torch.long),
+            torch.cat(vals_all) if vals_all else torch.zeros(0, dtype=self.dtype),
+            (N * M, self.n_params),
+            check_invariants=False,
+        ).coalesce()
+        return A.to_sparse_csr() if layout == torch.sparse_csr else A
+
     # ------------------------------------------------------------------ evaluation
     def _check_points(self, elements: Tensor, xi: Tensor) -> tuple[Tensor, Tensor]:
         elements = torch.as_tensor(elements, device=self.device)
