@@ -8,6 +8,7 @@ __all__ = [
     "InvertedElementError",
     "FileFormatError",
     "MissingDependencyError",
+    "OutsideHostError",
 ]
 
 
@@ -25,6 +26,17 @@ class InvertedElementError(MeshError):
     def __init__(self, message: str, elements=()):
         super().__init__(message)
         self.elements = list(elements)
+
+
+class OutsideHostError(MeshError):
+    """Points that lie outside every element of a host mesh; ``indices`` holds their positions.
+
+    ``indices`` is ``(K,)`` for points ``(N, 3)``, or ``(K, nbatch + 1)`` multi-indices into ``(..., N)``.
+    """
+
+    def __init__(self, message: str, indices=()):
+        super().__init__(message)
+        self.indices = indices
 
 
 class FileFormatError(FacemorphError, ValueError):
