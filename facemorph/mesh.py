@@ -15,7 +15,6 @@ This module imports torch and numpy only.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from dataclasses import dataclass, field
 from typing import Iterable, NamedTuple, Sequence
@@ -27,7 +26,7 @@ from torch import Tensor
 from . import hermite
 from .errors import InvertedElementError, MeshError
 
-__all__ = ["MeshGroup", "Marker", "HermiteMesh", "FACE_NAMES", "face_xi", "InvertedReport"]
+__all__ = ["MeshGroup", "Marker", "HermiteMesh", "FACE_NAMES", "face_xi", "InvertedReport", "det3", "gauss_dx_dxi"]
 
 #: Hex faces in the order of an element's ``Faces:`` list in EX files (1-based).
 FACE_NAMES = {1: "xi1=0", 2: "xi1=1", 3: "xi2=0", 4: "xi2=1", 5: "xi3=0", 6: "xi3=1"}
@@ -302,7 +301,10 @@ class HermiteMesh:
     def element_dofs(self, params: Tensor | None = None) -> Tensor:
         """Element-local DOFs ``(..., E, L, 3)`` from the DOF map."""
         u = self.params if params is None else params
-        g = u[..., self.dof_index, :]  # (..., E, L, J, 3)
+        # index_select (backward: index_add) is much faster than advanced indexing under autograd.
+        g = u.index_select(-2, self.dof_index.reshape(-1)).reshape(*u.shape[:-2], *self.dof_index.shape, 3)
+        if self.dof_index.shape[-1] == 1:
+            return g[..., 0, :] * self.dof_coef
         return (g * self.dof_coef[..., None]).sum(-2)
 
     def dof_matrix(self) -> Tensor:
@@ -455,9 +457,7 @@ class HermiteMesh:
         For a surface mesh this is the element area.
         """
         dB, w = self._gauss_first(order)  # (G, d, L), (G,)
-        X = self.element_dofs(params)
-        J = torch.einsum("gil,...elc->...egci", dB, X)  # (..., E, G, 3, d)
-        return (_measure(J) * w).sum(-1)
+        return (_measure(gauss_dx_dxi(dB, self.element_dofs(params))) * w).sum(-1)
 
     def volume(self, order: int = 5, params: Tensor | None = None) -> Tensor:
         """Total volume ``(...)`` in mm³ (area in mm² for a surface mesh)."""
@@ -483,8 +483,7 @@ class HermiteMesh:
         G = xi.shape[0]
         dB = hermite.tensor_basis(self.basis, xi, _FIRST[self.dim])  # (G, d, L)
         X = self.element_dofs(params)
-        J = torch.einsum("gil,...elc->...egci", dB, X)
-        return _measure(J).amin(-1) if G else X.new_zeros(X.shape[:-2])
+        return _measure(gauss_dx_dxi(dB, X)).amin(-1) if G else X.new_zeros(X.shape[:-2])
 
     def inverted_elements(self, n: int = 6, params: Tensor | None = None) -> InvertedReport:
         """Elements with det J <= 0 at any of ``n**3`` sample points (any subject of a batch)."""
@@ -630,11 +629,29 @@ class Tessellation(NamedTuple):
     xi: Tensor  # (V, dim)
 
 
+def det3(A: Tensor) -> Tensor:
+    """det of ``(..., 3, 3)`` as (col₀ × col₁) · col₂: far faster than LU for many tiny matrices, and its
+    backward avoids the full-size zero tensors that element-wise indexing would create."""
+    c0, c1, c2 = A.unbind(-1)
+    return (torch.linalg.cross(c0, c1, dim=-1) * c2).sum(-1)
+
+
+def gauss_dx_dxi(dB: Tensor, X: Tensor) -> Tensor:
+    """∂x/∂ξ ``(..., E, G, 3, d)`` at fixed points of every element from their first-derivative basis
+    ``dB`` ``(G, d, L)`` and element DOFs ``X`` ``(..., E, L, 3)``: one broadcast matmul."""
+    G, d, L = dB.shape
+    batch, E = X.shape[:-3], X.shape[-3]
+    # A single GEMM (G·d × L) @ (L × batch·E·3) rather than a broadcast bmm over elements.
+    Xt = X.movedim(-2, 0).reshape(L, -1)
+    out = (dB.reshape(G * d, L) @ Xt).reshape(G, d, -1, E, 3)
+    return out.permute(2, 3, 0, 4, 1).reshape(*batch, E, G, 3, d)
+
+
 def _measure(J: Tensor) -> Tensor:
     """det of ``(..., 3, 3)``; area element of ``(..., 3, 2)``; length of ``(..., 3, 1)``."""
     d = J.shape[-1]
     if d == 3:
-        return torch.linalg.det(J)
+        return det3(J)
     if d == 2:
         return torch.linalg.cross(J[..., 0], J[..., 1], dim=-1).norm(dim=-1)
     return J[..., 0].norm(dim=-1)

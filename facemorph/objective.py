@@ -32,7 +32,7 @@ from torch import Tensor
 
 from . import hermite
 from .errors import MeshError
-from .mesh import HermiteMesh, face_xi
+from .mesh import HermiteMesh, det3, gauss_dx_dxi
 
 __all__ = [
     "ElementQuadratic",
@@ -40,6 +40,7 @@ __all__ = [
     "data_term",
     "attachment_term",
     "smoothing_term",
+    "volume_smoothing_term",
     "volume_terms",
     "global_volume_penalty",
     "local_volume_penalty",
@@ -64,21 +65,26 @@ class ElementQuadratic:
 
     def __call__(self, mesh: HermiteMesh, u: Tensor) -> Tensor:
         X = mesh.element_dofs(u if self.u0 is None else u - self.u0)
-        quad = torch.einsum("...elm,...emc,...elc->...", self.H, X, X)
-        lin = (X * self.b).sum((-1, -2, -3))
-        return self.scale * (quad - 2 * lin + self.c)
+        # One batched matmul: tr(Xᵀ H X) − 2 tr(Xᵀ b) = Σ X ⊙ (H X − 2 b).
+        return self.scale * ((X * (self.H @ X - 2 * self.b)).sum((-1, -2, -3)) + self.c)
+
+    def unshifted(self, mesh: HermiteMesh) -> "ElementQuadratic":
+        """The same form acting on ``u`` directly: (u − u₀)ᵀH(u − u₀) = uᵀHu − 2uᵀ(H u₀) + u₀ᵀH u₀."""
+        if self.u0 is None:
+            return self
+        X0 = mesh.element_dofs(self.u0)
+        HX0 = self.H @ X0
+        return ElementQuadratic(self.H, self.b + HX0, self.c + (X0 * (HX0 + 2 * self.b)).sum((-1, -2, -3)), self.scale)
 
     def __add__(self, other: "ElementQuadratic") -> "ElementQuadratic":
-        if self.u0 is not other.u0 and not (
-            self.u0 is not None and other.u0 is not None and torch.equal(self.u0, other.u0)
-        ):
-            raise ValueError("can only add quadratic forms with the same shift u0")
+        """Sum of two forms (shifts, if any, are folded in first; needs no mesh when neither is shifted)."""
+        if self.u0 is not None or other.u0 is not None:
+            raise ValueError("add shifted forms via .unshifted(mesh) first")
         return ElementQuadratic(
             self.scale * self.H + other.scale * other.H,
             self.scale * self.b + other.scale * other.b,
             self.scale * self.c + other.scale * other.c,
             1.0,
-            self.u0,
         )
 
 
@@ -234,11 +240,44 @@ def smoothing_term(
     return q
 
 
+def volume_smoothing_term(
+    mesh: HermiteMesh,
+    alpha: float = 1.0,
+    beta: float = 1.0,
+    order: int = 4,
+    reference: Tensor | None = None,
+) -> ElementQuadratic:
+    """F_S over the volume: ``(1/E) Σ_e ∫ α Σ_i ‖Δx,i‖² + β Σ_ij ‖Δx,ij‖² dξ`` (all ξ directions, mixed second
+    derivatives counted twice as in the full Hessian norm). Regularises parts of the mesh that no data
+    reaches (the interior, a deep surface with few attachments)."""
+    pts, w = hermite.gauss_rule(mesh.dim, order, mesh.dtype, mesh.device)
+    d = mesh.dim
+    derivs, wts = [], []
+    for i in range(d):
+        a = [0] * d
+        a[i] = 1
+        derivs.append(tuple(a))
+        wts.append(alpha)
+    for i in range(d):
+        for j in range(i, d):
+            a = [0] * d
+            a[i] += 1
+            a[j] += 1
+            derivs.append(tuple(a))
+            wts.append(beta * (1 if i == j else 2))
+    E, G = mesh.n_elements, len(pts)
+    el = torch.arange(E, device=mesh.device).repeat_interleave(G)
+    xi = pts.repeat(E, 1)
+    ww = w.repeat(E)[:, None] * torch.tensor(wts, dtype=mesh.dtype, device=mesh.device)[None] / E
+    t = torch.zeros(E * G, len(derivs), 3, dtype=mesh.dtype, device=mesh.device)
+    q = quadratic_from_points(mesh, el, xi, t, ww, derivs)
+    q.u0 = (mesh.params if reference is None else reference).detach()
+    return q
+
+
 def _gauss_jacobians(mesh: HermiteMesh, u: Tensor, order: int) -> tuple[Tensor, Tensor]:
     dB, w = mesh._gauss_first(order)  # (G, 3, L), (G,)
-    X = mesh.element_dofs(u)
-    J = torch.linalg.det(torch.einsum("gil,...elc->...egci", dB, X))  # (..., E, G)
-    return J, w
+    return det3(gauss_dx_dxi(dB, mesh.element_dofs(u))), w  # (..., E, G)
 
 
 def volume_terms(mesh: HermiteMesh, u: Tensor, J0: Tensor, w: Tensor, V0: Tensor, order: int = 5) -> tuple[Tensor, Tensor]:

@@ -4,10 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from facemorph import MeshError, hermite
+from facemorph import MeshError
 from facemorph.builders import box_mesh, shell_mesh
 from facemorph.objective import (
-    ElementQuadratic,
     data_term,
     global_volume_penalty,
     local_volume_penalty,
@@ -102,7 +101,6 @@ def test_volume_terms(mesh):
     g, l = volume_terms(mesh, mesh.params, J0, w, V0)
     assert float(g) == 0 and float(l) < 1e-28
     # uniform scaling by s: J = s³ J0, so global = local = (s³ − 1)²
-    vals = torch.as_tensor(mesh.param_label == 0)[:, None]
     u = mesh.params * 1.01
     g, l = volume_terms(mesh, u, J0, w, V0)
     torch.testing.assert_close(g, torch.tensor((1.01**3 - 1) ** 2, dtype=torch.float64))

@@ -1,0 +1,134 @@
+"""The ICP × L-BFGS fit on the synthetic validation cases (exactly volume-preserving known deformations)."""
+
+
+import numpy as np
+import pytest
+import torch
+
+from facemorph import MeshError
+from facemorph.builders import shell_mesh
+from facemorph.fit import FitError, FitOptions, fit_surface, free_rows
+from facemorph.synthetic import make_case
+
+
+def _material_rms(case):
+    truth = case.material_truth()
+
+    def f(mesh):
+        return float(((mesh.evaluate(*case.material) - truth) ** 2).sum(-1).mean().sqrt())
+
+    return f
+
+
+@pytest.fixture(scope="module")
+def sag():
+    return make_case("sag", n_points=4000, seed=1)
+
+
+@pytest.fixture(scope="module")
+def cheek():
+    return make_case("cheek", n_points=4000, seed=2)
+
+
+def _fit(case, **kw):
+    opts = FitOptions(**kw)
+    return fit_surface(case.mesh, case.points, opts, attachments=case.attachments, truth=_material_rms(case))
+
+
+@pytest.fixture(scope="module")
+def sag_fit(sag):
+    return _fit(sag)
+
+
+@pytest.fixture(scope="module")
+def cheek_fit(cheek):
+    return _fit(cheek)
+
+
+def test_sag_case_meets_paper_targets(sag, sag_fit):
+    m = sag_fit.metrics
+    print("sag", {k: round(v, 5) if isinstance(v, float) else v for k, v in m.items()})
+    assert m["rms_initial"] > 5 * sag.noise
+    assert abs(m["rms_final"] - sag.noise) <= 0.1 * sag.noise
+    assert m["abs_volume_change_percent"] <= 0.05
+    assert m["material_rms_final"] <= 0.5 * m["material_rms_initial"]
+    assert m["min_jacobian"] > 0
+
+
+def test_cheek_case_meets_paper_targets(cheek, cheek_fit):
+    m = cheek_fit.metrics
+    print("cheek", {k: round(v, 5) if isinstance(v, float) else v for k, v in m.items()})
+    assert m["rms_initial"] > 10 * cheek.noise
+    assert abs(m["rms_final"] - cheek.noise) <= 0.1 * cheek.noise
+    assert m["abs_volume_change_percent"] <= 0.05
+    assert m["material_rms_final"] < m["material_rms_initial"]
+
+
+def test_volume_term_matters():
+    """k = 0 against the default k on the cheek case, on a one-layer mesh (all nodes on the skin or the deep
+    surface: on the two-layer mesh, with k = 0 nothing carries the middle nodes along and the inner layer
+    folds, which the fit reports as inverted elements), with dense attachments."""
+    case = make_case("cheek", mesh=shell_mesh((10, 8, 1)), n_points=3000, n_attachments=600, seed=4)
+    # A little Sobolev smoothing over the volume in both runs: with k = 0 nothing else holds the corners of
+    # the deep surface, which no skin data reach.
+    with_k = _fit(case, max_outer=4, volume_smoothing=1e-5)
+    without = _fit(case, volume_local=0.0, volume_global=0.0, max_outer=4, volume_smoothing=1e-5)
+    a, b = with_k.metrics["abs_volume_change_percent"], without.metrics["abs_volume_change_percent"]
+    print(f"cheek volume change: {a:.4f} % with k = 100, {b:.4f} % with k = 0 ({b / max(a, 1e-12):.0f}x)")
+    assert a <= 0.05 and b > 10 * a
+
+
+def test_history_and_result_shape(sag_fit, sag):
+    h = sag_fit.history
+    assert len(h) == sag_fit.metrics["iterations"] >= 2
+    for key in ("data", "smoothing", "volume_local", "attachment", "rms", "max", "volume_change_percent", "min_jacobian", "time_s"):
+        assert key in h[0]
+    assert h[-1]["rms"] < h[0]["rms"] or len(h) == 1
+    # same topology, ids and groups as the input
+    assert sag_fit.mesh.same_topology(sag.mesh)
+    assert sorted(sag_fit.mesh.groups) == sorted(sag.mesh.groups)
+
+
+def test_deterministic_and_fixed_parameters(sag):
+    opts = dict(max_outer=2, max_inner=20, fixed=("deep",))
+    a = _fit(sag, **opts)
+    b = _fit(sag, **opts)
+    assert torch.equal(a.mesh.params, b.mesh.params)
+    held = np.setdiff1d(np.arange(sag.mesh.n_params), free_rows(sag.mesh, ("deep",)))
+    assert len(held) > 0
+    assert torch.equal(a.mesh.params[held], sag.mesh.params[held])
+    # d/ds3 at deep nodes stays free: only in-surface labels are held
+    deep_nodes = sag.mesh.groups["deep"].nodes
+    labels_held = set(sag.mesh.param_label[held].tolist())
+    assert labels_held == {0, 1, 2, 3} and set(np.unique(sag.mesh.param_node[held])) <= set(deep_nodes.tolist())
+
+
+def test_callback_receives_every_iteration(sag):
+    seen = []
+    fit_surface(sag.mesh, sag.points, FitOptions(max_outer=2, max_inner=10), callback=seen.append)
+    assert [r["iteration"] for r in seen] == list(range(1, len(seen) + 1)) and seen
+
+
+def test_bad_input_is_reported(sag):
+    pts = sag.points.clone()
+    pts[7, 0] = float("nan")
+    with pytest.raises(MeshError, match="not finite"):
+        fit_surface(sag.mesh, pts)
+    with pytest.raises(MeshError, match="no group"):
+        fit_surface(sag.mesh, sag.points, FitOptions(group="nose"))
+    with pytest.raises(MeshError, match="usable"):
+        fit_surface(sag.mesh, sag.points + 1e4, FitOptions(cutoff=5.0))
+    with pytest.raises(ValueError, match="volume_local"):
+        FitOptions(volume_local=-1.0)
+
+
+def test_inverted_elements_raise_fit_error():
+    """Attachments that drag the deep surface through the skin fold elements: reported, not returned."""
+    m = shell_mesh((4, 3, 1))
+    case = make_case("sag", mesh=m, n_points=500, seed=3)
+    ae, axi, at = case.attachments
+    # pull deep points 40 mm outward, far beyond the 15 mm thick skin
+    outward = at + 40.0 * at / at.norm(dim=-1, keepdim=True)
+    with pytest.raises(FitError, match="inverted") as info:
+        fit_surface(m, case.points, FitOptions(volume_local=0.0, attachment_weight=1e4, max_outer=3), attachments=(ae, axi, outward))
+    assert info.value.elements
