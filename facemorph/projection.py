@@ -6,7 +6,7 @@ Both are fixed-point computations (``DESIGN.md`` §5): they run under ``torch.no
 Internally every element is rewritten as a tensor of *cubic Hermite coefficients*
 ``c[a₁, a₂, a₃]`` (``a = 2 i + k``: node ``i``, derivative label ``k`` per direction), so that
 
-    x(ξ) = Σ c[a₁, a₂, a₃] φ_{a₁}(ξ₁) φ_{a₂}(ξ₂) φ_{a₃}(ξ₃),   φ = (ψ⁰₁, ψ¹₁, ψ⁰₂, ψ¹₂).
+    x(ξ) = Σ c[a₁, a₂, a₃] φ_{a₁}(ξ₁) φ_{a₂}(ξ₂) φ_{a₃}(ξ₃),  φ = (ψ⁰₁, ψ¹₁, ψ⁰₂, ψ¹₂).
 
 A linear Lagrange direction is rewritten exactly as Hermite (values at both ends, derivative = their
 difference), so one code path serves every basis. A face is then a *slice* of that tensor (on ξ_d = 0 only
@@ -77,8 +77,9 @@ def _h4(t: Tensor, order: int) -> Tensor:
 def hermite_coefficients(mesh: HermiteMesh, params: Tensor | None = None) -> Tensor:
     """Per-element cubic Hermite coefficient tensors ``(..., E, 4, 4, 3)`` (2-D) or ``(..., E, 4, 4, 4, 3)``.
 
-    ``x(ξ) = Σ c[a₁, …] Π φ_{a_d}(ξ_d)`` with ``φ`` the four cubic Hermite functions, ``a = 2 i + k`` (node ``i``,
-    label ``k``). Linear directions are rewritten exactly as Hermite. Differentiable in the parameters.
+    ``x(ξ) = Σ c[a₁, …] Π φ_{a_d}(ξ_d)`` with ``φ`` the four cubic Hermite functions and ``a = 2 i + k``
+    (node ``i``, label ``k``). Linear directions are rewritten exactly as Hermite. Differentiable in the
+    parameters.
 
     Raises:
         MeshError: a 1-D mesh.
@@ -139,7 +140,7 @@ def _face_blocks(Q: Tensor) -> Tensor:
 
 
 def _eval_cell(C: Tensor, xi: Tensor, jac: bool = True) -> tuple[Tensor, Tensor | None]:
-    """Position ``(m, 3)`` and ∂x/∂ξ ``(m, 3, 3)`` of tricubic blocks ``C`` ``(m, 4, 4, 4, 3)`` at ``xi`` ``(m, 3)``."""
+    """Position ``(m, 3)`` and ∂x/∂ξ ``(m, 3, 3)`` of tricubic blocks ``C`` ``(m, 4, 4, 4, 3)`` at ``xi``."""
     K = 2 if jac else 1
     B = [torch.stack([_h4(xi[:, d], j) for j in range(K)], 1) for d in range(3)]  # (m, K, 4)
     T = torch.einsum("mabcx,mkc->mabkx", C, B[2])
@@ -334,7 +335,9 @@ def _face_topology(mesh: HermiteMesh, faces: np.ndarray) -> _FaceTopology:
     _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
     free = (cnt[inv.reshape(-1)] == 1).reshape(F, 4) & (e[..., 0] != e[..., 1])
     dev = mesh.device
-    return _FaceTopology(torch.as_tensor(corners, device=dev), torch.as_tensor(node_faces, device=dev), torch.as_tensor(free, device=dev))
+    return _FaceTopology(
+        torch.as_tensor(corners, device=dev), torch.as_tensor(node_faces, device=dev), torch.as_tensor(free, device=dev)
+    )
 
 
 def _touch(uv: Tensor, eps: float) -> Tensor:
@@ -683,7 +686,9 @@ def embed_points(
         outside: what to do with points no element holds: ``"error"`` raises :class:`OutsideHostError`;
             ``"nearest"`` maps them to the nearest point of the external faces (ξ on the boundary,
             ``residual`` = distance to the host); ``"extrapolate"`` solves x(e, ξ) = X with ξ free to leave
-            [0, 1] in the element of that nearest boundary point. Either way ``inside`` is False for them.
+            [0, 1] in the element of that nearest boundary point (ξ is kept within [−10, 11]; a point the
+            cubic cannot reach keeps a large ``residual`` and a warning is logged). Either way ``inside`` is
+            False for them and a warning gives their count.
         max_candidates: candidate elements tried per point.
         samples, margin: the bounding boxes (samples per direction, padding as a fraction of the box).
         residual_tol: accepted ‖x(e, ξ) − X‖ in mm (default ``max(1e-10, 1000 eps)`` × the mesh's extent).
@@ -792,7 +797,13 @@ def embed_points(
         el_o, _, xi_o, x_o, d_o, _, _ = _finish_projection(fs, p[oi], sub[oi], row, uv, xtol, 3)
         if outside == "extrapolate":
             co = Cf[sub[oi] * E + el_o]
-            xi_o, d_o = _cell_newton(co, p[oi], xi_o, max_iter, xtol, -3.0, 4.0)
+            xi_o, d_o = _cell_newton(co, p[oi], xi_o, max_iter, xtol, -10.0, 11.0)
+            failed = d_o > residual_tol
+            if bool(failed.any()):
+                log.warning(
+                    "%d point(s) could not be extrapolated from their nearest element (residual up to %.3g mm)",
+                    int(failed.sum()), float(d_o.max()),
+                )
         elements[oi], xi[oi], residual[oi] = el_o, xi_o, d_o
     sh = (*batch, N)
     return Embedding(elements.reshape(sh), xi.reshape(*sh, 3), residual.reshape(sh), inside.reshape(sh))

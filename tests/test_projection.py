@@ -80,7 +80,8 @@ def brute_force_distance(mesh, faces, pts, n=60, k=256):
     R = len(grid)
     el, xi = mesh.face_points(faces, grid)
     X = mesh.evaluate(el, xi).reshape(len(faces), n + 1, n + 1, 3)
-    h = float(torch.maximum((X[:, 1:, 1:] - X[:, :-1, :-1]).norm(dim=-1), (X[:, 1:, :-1] - X[:, :-1, 1:]).norm(dim=-1)).max())
+    diag = torch.maximum((X[:, 1:, 1:] - X[:, :-1, :-1]).norm(dim=-1), (X[:, 1:, :-1] - X[:, :-1, 1:]).norm(dim=-1))
+    h = float(diag.max())
     dd, ii = cKDTree(X.reshape(-1, 3).numpy()).query(pts.numpy(), k=min(k, len(faces) * R))
     assert (dd[:, -1] > dd[:, 0] + h).all() or dd.shape[1] == len(faces) * R
     rows = ii // R
@@ -250,7 +251,9 @@ def test_box_external_faces_exact_and_outward():
 def test_box_face_group_boundary(dtype, tol):
     """Group xi3_1 (top of the box): points off to the side land on its rim and are flagged."""
     m = box_mesh((2, 2, 1), dtype=dtype)
-    pts = torch.tensor([[0.5, 0.5, 1.3], [0.2, 0.7, 0.9], [1.4, 0.5, 1.2], [0.5, -0.3, 0.8], [-0.2, 1.2, 1.0]], dtype=dtype)
+    pts = torch.tensor(
+        [[0.5, 0.5, 1.3], [0.2, 0.7, 0.9], [1.4, 0.5, 1.2], [0.5, -0.3, 0.8], [-0.2, 1.2, 1.0]], dtype=dtype
+    )
     pr = project_to_faces(m, pts, "xi3_1")
     assert pr.on_boundary.tolist() == [False, False, True, True, True]
     ref = torch.tensor([0.3, 0.1, (0.4**2 + 0.2**2) ** 0.5, (0.3**2 + 0.2**2) ** 0.5, 0.08**0.5], dtype=dtype)
@@ -266,7 +269,8 @@ def test_edge_walk_reaches_other_faces():
     pts = torch.rand(3000, 3, generator=g, dtype=F64) * 1.4 - 0.2
     pts = pts[((pts < 0) | (pts > 1)).any(-1)]  # outside: edge walks on a convex surface reach the minimum
     pr = project_to_faces(m, pts, resolution=1, n_seeds=1, max_seeds=1)  # one seed at a face corner
-    torch.testing.assert_close(pr.distance, box_distance(pts, torch.zeros(3, dtype=F64), torch.ones(3, dtype=F64)), rtol=0, atol=1e-12)
+    ref = box_distance(pts, torch.zeros(3, dtype=F64), torch.ones(3, dtype=F64))
+    torch.testing.assert_close(pr.distance, ref, rtol=0, atol=1e-12)
 
 
 # ------------------------------------------------------------------------------------------- batch, errors
@@ -311,7 +315,8 @@ def test_projection_errors(shell):
     empty = project_to_faces(shell, torch.zeros(0, 3, dtype=F64), "skin")
     assert empty.distance.shape == (0,)
     # Fixed-point results: no graph even when the parameters require gradients.
-    pr = project_to_faces(shell.with_params(shell.params.clone().requires_grad_()), torch.ones(4, 3, dtype=F64) * 90, "skin")
+    live = shell.with_params(shell.params.clone().requires_grad_())
+    pr = project_to_faces(live, torch.ones(4, 3, dtype=F64) * 90, "skin")
     assert not pr.distance.requires_grad and not pr.points_on_surface.requires_grad
 
 
