@@ -3,8 +3,11 @@
     facemorph info MESH [--field NAME] [--json]
     facemorph convert IN OUT [--field NAME] [--group NAME] [--resolution N]
     facemorph example {shell,box} -o OUT [--shape N N N]
+    facemorph fit-surface MESH POINTS --group NAME -o OUT.exf [--json] [key=value ...]
+    facemorph embed --host-ref A.exf --host-deformed B.exf SLAVE... -o OUTDIR
+    facemorph register --scan S --scan-landmarks L --model M --model-landmarks LM -o T.json
 
-Exit codes: 0 success; 2 a usage error or bad input (a missing or malformed file, an inconsistent mesh,
+Exit codes: 0 success; 3 a fit that failed (diverged, inverted elements); 2 a usage error or bad input (a missing or malformed file, an inconsistent mesh,
 an unknown group: one line on stderr, the traceback only with ``--verbose``); 1 an internal failure.
 """
 
@@ -133,6 +136,136 @@ def _cmd_example(args) -> int:
     return 0
 
 
+def _cmd_register(args) -> int:
+    """``facemorph register``: scan + landmarks -> a scan -> model similarity in JSON (and the moved scan)."""
+    from .io import EX_SUFFIXES, read_mesh
+    from .io.landmarks import read_landmarks, read_model_landmarks, read_name_map
+    from .io.scans import read_scan, write_scan
+    from .registration import RegistrationOptions, register
+
+    scan = read_scan(args.scan, units=args.units)
+    scan_lms = read_landmarks(args.scan_landmarks, scale=scan.scale)  # in the scan file's units
+    if Path(args.model).suffix.lower() in EX_SUFFIXES:
+        model = read_mesh(args.model)
+        model_lms = read_model_landmarks(args.model_landmarks or "markers", mesh=model)
+    else:
+        if not args.model_landmarks:
+            raise FileFormatError(args.model, None, "a surface model needs --model-landmarks")
+        model = read_scan(args.model, units=args.model_units)
+        model_lms = read_model_landmarks(args.model_landmarks)
+        model_lms = {k: v * model.scale for k, v in model_lms.items()}
+    options = RegistrationOptions(
+        scale=args.scale, robust=args.robust, threshold=args.threshold, icp=args.icp,
+        icp_max_distance=args.icp_distance, icp_kernel=args.icp_kernel, icp_region=tuple(args.icp_region or ()),
+        icp_region_radius=args.icp_radius, surface_group=args.group,
+    )
+    mapping = read_name_map(args.map) if args.map else None
+    T = register(scan, scan_lms, model_lms, model=model, mapping=mapping, options=options)
+    T.to_json(args.output)
+    log.info("%r", T)
+    print(f"wrote {args.output}: scale {T.scale:.6g}, rotation {T.angle_deg:.4g} deg, landmark RMS "
+          f"{T.landmark_rms:.4g} mm over {len(T.names) - len(T.rejected)} landmarks"
+          + (f", rejected {', '.join(T.rejected)}" if T.rejected else "")
+          + (f", ICP fitness {T.icp_fitness:.3g} rmse {T.icp_rmse:.3g} mm" if T.icp_fitness is not None else ""))
+    if args.apply:
+        out = write_scan(T.apply_scan(scan), args.apply)  # atomic
+        print(f"wrote {out}")
+    return 0
+
+
+def _cmd_fit_surface(args) -> int:
+    """``facemorph fit-surface``: fit a mesh's face group to points, write the fitted mesh."""
+    import torch
+
+    from .config import apply_overrides, parse_overrides
+    from .fit import FitOptions, fit_surface
+    from .io.points import read_points
+
+    overrides = parse_overrides(args.overrides)
+    if args.group is not None:
+        overrides["group"] = args.group
+    options = apply_overrides(FitOptions(), overrides)
+    mesh = _read(args.mesh, args.field)
+    pts, normals = read_points(args.points)
+    bar = None
+    if not args.quiet and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=options.max_outer, desc="fit", unit="round", file=sys.stderr, leave=False)
+
+    def progress(rec: dict) -> None:
+        log.info("round %d: data RMS %.4g mm, volume %+.4f %%", rec["iteration"], rec["rms"], rec["volume_change_percent"])
+        if bar is not None:
+            bar.set_postfix(rms=f"{rec['rms']:.4g}", dV=f"{rec['volume_change_percent']:+.3g}%")
+            bar.update(1)
+
+    try:
+        result = fit_surface(
+            mesh, torch.as_tensor(pts), options, normals=None if normals is None else torch.as_tensor(normals),
+            callback=progress,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    out = _write(result.mesh, args.output, args.field)
+    m = result.metrics
+    if args.json:
+        print(json.dumps(_finite({"output": str(out), **m}), allow_nan=False))
+    else:
+        print(
+            f"wrote {out}: data RMS {m['rms_initial']:.4g} -> {m['rms_final']:.4g} mm (max {m['max_final']:.4g}), "
+            f"volume change {m['volume_change_percent']:+.4f} %, min det J {m['min_jacobian']:.4g}, "
+            f"{m['iterations']} rounds, {m['time_s']:.2f} s"
+        )
+    return 0
+
+
+def _cmd_embed(args) -> int:
+    """``facemorph embed``: carry a host's deformation into slave meshes / point sets / triangle meshes."""
+    import numpy as np
+    import torch
+
+    from .hostmesh import embed
+    from .io import EX_SUFFIXES
+    from .io.atomic import atomic_write
+    from .io.points import read_points, write_points
+
+    ref = _read(args.host_ref, args.field)
+    dfm = _read(args.host_deformed, args.field)
+    ref.check_same_topology(dfm, "reference and deformed hosts")
+    outdir = Path(args.output)
+    outdir.mkdir(parents=True, exist_ok=True)
+    for slave_path in args.slaves:
+        sp = Path(slave_path)
+        suffix = sp.suffix.lower()
+        target = outdir / sp.name
+        if suffix in EX_SUFFIXES or suffix in (".exnode", ".exelem"):
+            slave = _read(str(sp), args.field)
+            moved = embed(ref, slave, outside=args.outside).transfer(dfm)
+            if target.suffix.lower() not in _EX_OUT:
+                target = target.with_suffix(".exf")
+            _write(moved, str(target), args.field)
+        elif suffix in (".ply", ".obj", ".stl", ".off"):
+            import trimesh
+
+            tm = trimesh.load(str(sp), force="mesh", process=False)
+            verts = torch.as_tensor(np.asarray(tm.vertices, dtype=np.float64))
+            faces = np.asarray(tm.faces, dtype=np.int64)
+            moved = embed(ref, (verts, faces), outside=args.outside).transfer(dfm)
+            out_tm = trimesh.Trimesh(moved.vertices.detach().numpy(), faces, process=False)
+            atomic_write(target, lambda tmp: out_tm.export(tmp, file_type=suffix[1:]))
+        elif suffix in (".csv", ".npy", ".xyz"):
+            pts, _ = read_points(sp)
+            moved = embed(ref, torch.as_tensor(pts), outside=args.outside).transfer(dfm)
+            if suffix == ".xyz":
+                target = target.with_suffix(".csv")
+            write_points(moved.detach().numpy(), target)
+        else:
+            raise FileFormatError(sp, None, "slaves must be EX meshes, .ply/.obj/.stl/.off surfaces or .csv/.npy points")
+        print(f"wrote {target}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for documentation and tests)."""
     common = argparse.ArgumentParser(add_help=False)
@@ -174,6 +307,60 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--size", type=float, nargs=3, metavar="MM", default=(1.0, 1.0, 1.0), help="box size in mm")
     q.add_argument("--field", default="coordinates", help="coordinate field name (default: coordinates)")
     q.set_defaults(func=_cmd_example)
+
+    q = sub.add_parser("register", parents=[common], help="register a scan to a model on landmarks (+ ICP)",
+                       description="Similarity (--scale) or rigid registration of a scan to a model from named "
+                       "landmarks, robust to wrong ones, then point-to-plane ICP on the model surface. Writes the "
+                       "scan -> model transform as JSON (matrix, scale, residuals, rejected).")
+    q.add_argument("--scan", required=True, help="scan (.ply .obj .stl .off .xyz .pcd .pts)")
+    q.add_argument("--scan-landmarks", required=True, help="scan landmarks (.csv .json .pp .ljson), in the scan's units")
+    q.add_argument("--model", required=True, help="Hermite mesh (.exf) or surface (.ply .obj .stl ...)")
+    q.add_argument("--model-landmarks", default=None, help="model landmarks (.csv .json .pp .ljson), a CSV of "
+                   "name,element_id,xi1,xi2,xi3 material points, or 'markers' (default for EX models)")
+    q.add_argument("-o", "--output", required=True, help="the transform (JSON)")
+    q.add_argument("--scale", action="store_true", help="estimate a scale too (similarity; default rigid)")
+    q.add_argument("--apply", metavar="OUT", default=None, help="also write the scan moved into the model frame")
+    q.add_argument("--icp", action=argparse.BooleanOptionalAction, default=True, help="refine by ICP (default: on)")
+    q.add_argument("--robust", action=argparse.BooleanOptionalAction, default=True,
+                   help="reject wrong landmarks (least median of squares; default: on)")
+    q.add_argument("--threshold", type=float, default=None, help="landmark rejection threshold in mm (default: 2.5 sigma)")
+    q.add_argument("--map", default=None, help="CSV of scan_name,model_name pairs")
+    q.add_argument("--units", default="auto", choices=["auto", "mm", "m", "cm", "um"], help="scan units (default: auto)")
+    q.add_argument("--model-units", default="auto", choices=["auto", "mm", "m", "cm", "um"], help="surface model units")
+    q.add_argument("--icp-distance", type=float, default=5.0, help="ICP correspondence cut-off in mm (default 5)")
+    q.add_argument("--icp-kernel", default="tukey", choices=["tukey", "huber", "none"], help="ICP robust kernel")
+    q.add_argument("--icp-region", nargs="+", metavar="NAME", default=None,
+                   help="model landmarks whose neighbourhoods are the rigid region ICP uses")
+    q.add_argument("--icp-radius", type=float, default=30.0, help="radius of the ICP region in mm (default 30)")
+    q.add_argument("--group", default=None, help="face group of a Hermite model for ICP (default: skin, if any)")
+    q.set_defaults(func=_cmd_register)
+    q = sub.add_parser("fit-surface", parents=[common], help="fit a mesh's face group to points",
+                       description="Volume-preserving ICP x L-BFGS fit of MESH's face group to POINTS (in the mesh's "
+                       "frame, mm); writes the fitted mesh with the same element and node ids and groups. Options of "
+                       "facemorph.fit.FitOptions as key=value (e.g. volume_local=100 max_outer=10 cutoff=5). "
+                       "Exit codes: 0 done, 2 bad input, 3 the fit failed (diverged or inverted elements).")
+    q.add_argument("mesh", help="mesh file (.exf)")
+    q.add_argument("points", help="data points (.npy, .csv, .ply, .xyz, ...)")
+    q.add_argument("overrides", nargs="*", metavar="key=value", help="FitOptions overrides")
+    q.add_argument("--group", default=None, help="face group to fit (default: skin)")
+    q.add_argument("-o", "--output", required=True, help="fitted mesh (.exf, or a convert output format)")
+    q.add_argument("--field", default="coordinates", help="coordinate field (default: coordinates)")
+    q.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    q.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    q.set_defaults(func=_cmd_fit_surface)
+
+    q = sub.add_parser("embed", parents=[common], help="carry a host's deformation into embedded meshes/points",
+                       description="Embed each SLAVE in the reference host (material coordinates found once) and "
+                       "transfer it to the deformed host: EX meshes (positions and all nodal derivatives), "
+                       ".ply/.obj/.stl surfaces and .csv/.npy points. Outputs go to OUTDIR with the slaves' names.")
+    q.add_argument("slaves", nargs="+", metavar="SLAVE", help="slave files")
+    q.add_argument("--host-ref", required=True, help="reference host mesh (.exf)")
+    q.add_argument("--host-deformed", required=True, help="deformed host mesh, same topology (.exf)")
+    q.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder")
+    q.add_argument("--outside", default="error", choices=["error", "nearest", "extrapolate"],
+                   help="slave points outside the host: error (default), nearest boundary point, or extrapolate")
+    q.add_argument("--field", default="coordinates", help="coordinate field (default: coordinates)")
+    q.set_defaults(func=_cmd_embed)
     return p
 
 
@@ -189,13 +376,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        # key=value overrides may come after options too (argparse stops collecting a positional list at the
+        # first option): collect the leftovers here for commands that take overrides.
+        args, extra = parser.parse_known_args(argv)
+        if extra:
+            if hasattr(args, "overrides") and all("=" in e and not e.startswith("-") for e in extra):
+                args.overrides = list(args.overrides) + extra
+            else:
+                parser.error(f"unrecognized arguments: {' '.join(extra)}")
     except SystemExit as exc:  # --help, --version (0) and usage errors (2)
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     verbose = bool(getattr(args, "verbose", False))
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from .fit import FitError
+
     try:
         return int(args.func(args) or 0)
+    except FitError as exc:
+        if verbose:
+            traceback.print_exc()
+        print(f"facemorph: fit failed: {_one_line(exc)}", file=sys.stderr)
+        return 3
     except _USER_ERRORS as exc:
         if verbose:
             traceback.print_exc()

@@ -68,7 +68,7 @@ class FitOptions:
     attachment_weight: float = 1.0
     fixed: tuple[str, ...] = ()  # node groups whose parameters are held fixed
     max_outer: int = 15
-    max_inner: int = 100
+    max_inner: int = 100  # L-BFGS iterations per ICP round
     tol: float = 1e-4  # stop when the data RMS changes by less than this fraction between ICP rounds
     cutoff: float | None = None  # mm: points farther than this from the surface are ignored
     normal_angle: float | None = 60.0  # degrees: max angle between data normal and surface normal
