@@ -51,6 +51,8 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "slow: a long test (deselect with -m 'not slow')")
+    if not any(str(m).split(":")[0].strip() == "network" for m in config.getini("markers")):
+        config.addinivalue_line("markers", "network: fetches real data from PyPI once (cached; runs in CI)")
 
 
 @pytest.fixture

@@ -1,0 +1,343 @@
+"""Scan preprocessing (Open3D): crop, boundary trimming, voxel downsampling, outlier removal, normals.
+
+:func:`preprocess` runs the steps a :class:`PreprocessOptions` turns on, in this order, and reports each
+one (points in, points out) in the returned list of :class:`StepReport`:
+
+1. ``crop_box`` — keep points inside an axis-aligned box (mm);
+2. ``crop_sphere`` — keep points within a sphere;
+3. ``crop_landmarks`` — keep points within ``landmark_radius`` of any of the given landmarks;
+4. ``boundary`` — drop points within ``boundary_distance`` of the scan's open boundary: for a mesh, the
+   distance to its boundary edges (edges with one triangle), exact point-to-segment; for a point cloud,
+   the distance to the boundary points Open3D's ``compute_boundary_points`` finds. Scanner data are worst
+   at the edge of the field of view (grazing angles, hair, partial triangles);
+5. ``voxel`` — voxel-grid downsampling (one averaged point per occupied voxel; triangles are dropped);
+6. ``statistical_outliers`` — Open3D's statistical outlier removal (mean distance to ``k`` neighbours beyond
+   ``std_ratio`` standard deviations);
+7. ``radius_outliers`` — Open3D's radius outlier removal (fewer than ``n`` neighbours within ``radius``);
+8. ``normals`` — estimate normals (Open3D, hybrid KD-tree search) unless the scan has them or
+   ``recompute_normals``; a mesh scan takes area-weighted vertex normals from its triangles; then orient
+   them: ``"centroid"`` (away from the centroid: outward for a face or head scan), ``"viewpoint"`` (towards
+   ``viewpoint``, a scanner's position), ``"tangent"`` (Open3D's consistent tangent planes, then outward
+   on average) or ``"none"``.
+
+Triangles survive cropping and point removal (those with a removed vertex are dropped) but not voxel
+downsampling. Open3D is imported inside the functions that use it.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Mapping, NamedTuple, Optional
+
+import numpy as np
+
+from .errors import FacemorphError, require
+from .io.scans import Scan, read_scan
+
+__all__ = [
+    "PreprocessOptions",
+    "StepReport",
+    "preprocess",
+    "read_scan",
+    "Scan",
+    "boundary_edges",
+    "distance_to_boundary",
+    "orient_normals",
+    "estimate_normals",
+    "vertex_normals",
+]
+
+log = logging.getLogger(__name__)
+
+
+class StepReport(NamedTuple):
+    """One preprocessing step: its name, points before and after, and what it did."""
+
+    step: str
+    points_in: int
+    points_out: int
+    detail: str = ""
+
+    def __str__(self) -> str:
+        return f"{self.step}: {self.points_in} -> {self.points_out} points" + (f" ({self.detail})" if self.detail else "")
+
+
+@dataclass(frozen=True)
+class PreprocessOptions:
+    """Which preprocessing steps run, and how (lengths in mm). ``None`` turns a step off.
+
+    Attributes:
+        crop_box: ``((xmin, ymin, zmin), (xmax, ymax, zmax))``.
+        crop_sphere: ``((cx, cy, cz), radius)``.
+        landmark_radius: keep points within this distance of the landmarks passed to :func:`preprocess`.
+        boundary_distance: drop points within this distance of the open boundary.
+        boundary_radius, boundary_max_nn, boundary_angle: Open3D's boundary detection for point clouds
+            (search radius, neighbours, angle threshold in degrees).
+        voxel_size: voxel-grid downsampling edge.
+        statistical_neighbors, statistical_std_ratio: statistical outlier removal (``k``, ratio).
+        radius_min_points, radius_radius: radius outlier removal.
+        normals: estimate/orient normals at the end.
+        recompute_normals: estimate even when the scan has normals.
+        normal_radius, normal_max_nn: Open3D's hybrid search for normal estimation.
+        orient: ``"centroid"``, ``"viewpoint"``, ``"tangent"`` or ``"none"``.
+        viewpoint: the point normals face towards with ``orient="viewpoint"``.
+        tangent_k: neighbours for ``orient="tangent"``.
+    """
+
+    crop_box: Optional[tuple] = None
+    crop_sphere: Optional[tuple] = None
+    landmark_radius: Optional[float] = None
+    boundary_distance: Optional[float] = None
+    boundary_radius: float = 5.0
+    boundary_max_nn: int = 30
+    boundary_angle: float = 90.0
+    voxel_size: Optional[float] = None
+    statistical_neighbors: Optional[int] = None
+    statistical_std_ratio: float = 2.0
+    radius_min_points: Optional[int] = None
+    radius_radius: float = 5.0
+    normals: bool = True
+    recompute_normals: bool = False
+    normal_radius: float = 5.0
+    normal_max_nn: int = 30
+    orient: str = "centroid"
+    viewpoint: tuple = (0.0, 0.0, 1000.0)
+    tangent_k: int = 15
+
+    def __post_init__(self) -> None:
+        if self.orient not in ("centroid", "viewpoint", "tangent", "none"):
+            raise FacemorphError(f"orient must be 'centroid', 'viewpoint', 'tangent' or 'none', got {self.orient!r}")
+        for name in ("landmark_radius", "boundary_distance", "voxel_size"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise FacemorphError(f"{name} must be positive, got {v}")
+
+
+# ---------------------------------------------------------------------------------------------- geometry
+def boundary_edges(faces: np.ndarray) -> np.ndarray:
+    """``(B, 2)`` vertex pairs of the edges that belong to exactly one triangle."""
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = np.sort(e, axis=1)
+    uniq, counts = np.unique(e, axis=0, return_counts=True)
+    return uniq[counts == 1]
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
+    q = a + np.clip(t, 0.0, 1.0)[:, None] * ab
+    return np.linalg.norm(p - q, axis=1)
+
+
+def distance_to_boundary(points: np.ndarray, faces: np.ndarray, cutoff: float) -> np.ndarray:
+    """``(N,)`` exact distance from each point to the mesh's boundary edges, ``inf`` beyond ``cutoff``
+    (and everywhere when the mesh is closed)."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    be = boundary_edges(faces)
+    out = np.full(len(pts), np.inf)
+    if not len(be):
+        return out
+    a, b = pts[be[:, 0]], pts[be[:, 1]]
+    mid = 0.5 * (a + b)
+    half = 0.5 * float(np.linalg.norm(b - a, axis=1).max())
+    # Any segment within `cutoff` of p has its midpoint within cutoff + half its length.
+    lists = cKDTree(mid).query_ball_point(pts, cutoff + half)
+    counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(pts))
+    if counts.sum() == 0:
+        return out
+    pi = np.repeat(np.arange(len(pts)), counts)
+    si = np.fromiter((j for x in lists for j in x), dtype=np.int64, count=int(counts.sum()))
+    d = _segment_distance(pts[pi], a[si], b[si])
+    np.minimum.at(out, pi, d)
+    out[out > cutoff] = np.inf
+    return out
+
+
+def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals ``(N, 3)`` of a triangle mesh (zero for unused vertices)."""
+    v = np.asarray(points, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], fn)
+    n = np.linalg.norm(vn, axis=1, keepdims=True)
+    return vn / np.where(n > 0, n, 1.0)
+
+
+def orient_normals(points: np.ndarray, normals: np.ndarray, mode: str = "centroid", viewpoint=None) -> np.ndarray:
+    """Flip normals per point: ``"centroid"`` away from the centroid, ``"viewpoint"`` towards ``viewpoint``."""
+    p = np.asarray(points, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64).copy()
+    if mode == "centroid":
+        d = p - p.mean(axis=0)
+    elif mode == "viewpoint":
+        d = np.asarray(viewpoint, dtype=np.float64).reshape(1, 3) - p
+    else:
+        raise FacemorphError(f"unknown orientation {mode!r}")
+    flip = np.einsum("ij,ij->i", n, d) < 0
+    n[flip] *= -1
+    return n
+
+
+def estimate_normals(points: np.ndarray, radius: float = 5.0, max_nn: int = 30) -> np.ndarray:
+    """Unoriented unit normals ``(N, 3)`` by local PCA (Open3D, hybrid radius / k-NN search)."""
+    o3d = require("open3d", "scan", "normal estimation")
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius), max_nn=int(max_nn)))
+    return np.asarray(pc.normals).copy()
+
+
+# ---------------------------------------------------------------------------------------------- pipeline
+def preprocess(
+    scan: Scan,
+    options: PreprocessOptions = PreprocessOptions(),
+    landmarks: Mapping[str, np.ndarray] | np.ndarray | None = None,
+) -> tuple[Scan, list[StepReport]]:
+    """Run the preprocessing steps that ``options`` turns on (see the module notes for the order).
+
+    Args:
+        scan: the scan (mm).
+        options: :class:`PreprocessOptions`.
+        landmarks: ``{name: (3,)}`` or ``(K, 3)``, for ``landmark_radius`` cropping.
+
+    Returns:
+        the processed scan and one :class:`StepReport` per step that ran.
+
+    Raises:
+        FacemorphError: a step leaves no points (naming it), landmark cropping without landmarks.
+    """
+    o = options
+    report: list[StepReport] = []
+    where = scan.path or "scan"
+
+    def step(name: str, new: Scan, detail: str = "") -> Scan:
+        report.append(StepReport(name, scan.n_points, new.n_points, detail))
+        log.info("%s: %s", where, report[-1])
+        if new.n_points == 0:
+            raise FacemorphError(f"{where}: preprocessing step {name!r} removed every point ({detail})")
+        return new
+
+    if o.crop_box is not None:
+        lo, hi = (np.asarray(v, dtype=np.float64).reshape(3) for v in o.crop_box)
+        keep = ((scan.points >= lo) & (scan.points <= hi)).all(axis=1)
+        scan = step("crop_box", scan.select(keep), f"box {lo.tolist()} .. {hi.tolist()}")
+    if o.crop_sphere is not None:
+        c, r = np.asarray(o.crop_sphere[0], dtype=np.float64).reshape(3), float(o.crop_sphere[1])
+        keep = np.linalg.norm(scan.points - c, axis=1) <= r
+        scan = step("crop_sphere", scan.select(keep), f"centre {c.tolist()}, radius {r:g}")
+    if o.landmark_radius is not None:
+        if landmarks is None:
+            raise FacemorphError(f"{where}: landmark_radius cropping needs landmarks")
+        from .registration import region_mask
+
+        lm = np.stack(list(landmarks.values())) if isinstance(landmarks, Mapping) else np.asarray(landmarks, np.float64)
+        lm = lm.reshape(-1, 3)
+        lm = lm[np.isfinite(lm).all(axis=1)]
+        keep = region_mask(scan.points, lm, o.landmark_radius)
+        scan = step("crop_landmarks", scan.select(keep), f"within {o.landmark_radius:g} mm of {len(lm)} landmarks")
+    if o.boundary_distance is not None:
+        if scan.is_mesh:
+            d = distance_to_boundary(scan.points, scan.faces, o.boundary_distance)
+            nb = len(boundary_edges(scan.faces))
+            keep = ~(d <= o.boundary_distance)
+            scan = step("boundary", scan.select(keep), f"{nb} boundary edges, distance {o.boundary_distance:g} mm")
+        else:
+            keep, nb = _cloud_boundary_keep(scan, o)
+            scan = step("boundary", scan.select(keep), f"{nb} boundary points (Open3D), distance {o.boundary_distance:g} mm")
+    if o.voxel_size is not None:
+        pc = scan.to_open3d()
+        down = pc.voxel_down_sample(float(o.voxel_size))
+        new = Scan(
+            np.asarray(down.points),
+            np.asarray(down.normals) if scan.normals is not None and down.has_normals() else None,
+            np.asarray(down.colors) if scan.colors is not None and down.has_colors() else None,
+            None,
+            scan.path,
+            scan.units,
+            scan.scale,
+        )
+        if new.normals is not None:
+            nn = np.linalg.norm(new.normals, axis=1, keepdims=True)
+            new = new.replace(normals=new.normals / np.where(nn > 0, nn, 1.0))
+        scan = step("voxel", new, f"voxel {o.voxel_size:g} mm" + ("; triangles dropped" if scan.is_mesh else ""))
+    if o.statistical_neighbors is not None:
+        _, idx = scan.to_open3d().remove_statistical_outlier(int(o.statistical_neighbors), float(o.statistical_std_ratio))
+        scan = step(
+            "statistical_outliers",
+            scan.select(np.asarray(idx, dtype=np.int64)),
+            f"k {o.statistical_neighbors}, std ratio {o.statistical_std_ratio:g}",
+        )
+    if o.radius_min_points is not None:
+        _, idx = scan.to_open3d().remove_radius_outlier(int(o.radius_min_points), float(o.radius_radius))
+        scan = step(
+            "radius_outliers",
+            scan.select(np.asarray(idx, dtype=np.int64)),
+            f"at least {o.radius_min_points} neighbours within {o.radius_radius:g} mm",
+        )
+    if o.normals:
+        scan, detail = _normals(scan, o)
+        step("normals", scan, detail)
+    return scan, report
+
+
+def _cloud_boundary_keep(scan: Scan, o: PreprocessOptions) -> tuple[np.ndarray, int]:
+    o3d = require("open3d", "scan", "boundary detection for point clouds")
+    from scipy.spatial import cKDTree
+
+    pts = scan.points
+    normals = scan.normals if scan.normals is not None else estimate_normals(pts, o.normal_radius, o.normal_max_nn)
+    tpc = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts))
+    tpc.point.normals = o3d.core.Tensor(normals)
+    _, mask = tpc.compute_boundary_points(float(o.boundary_radius), int(o.boundary_max_nn), float(o.boundary_angle))
+    is_b = mask.numpy().astype(bool)
+    if not is_b.any():
+        return np.ones(len(pts), dtype=bool), 0
+    d, _ = cKDTree(pts[is_b]).query(pts, k=1)
+    return d > o.boundary_distance, int(is_b.sum())
+
+
+def _normals(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    if scan.normals is not None and not o.recompute_normals:
+        n, how = scan.normals, "kept the scan's normals"
+    elif scan.is_mesh:
+        n, how = vertex_normals(scan.points, scan.faces), "area-weighted vertex normals from the triangles"
+        bad = np.linalg.norm(n, axis=1) == 0
+        if bad.any():  # vertices used by no triangle: fall back to PCA there
+            n[bad] = estimate_normals(scan.points, o.normal_radius, o.normal_max_nn)[bad]
+    else:
+        n, how = estimate_normals(scan.points, o.normal_radius, o.normal_max_nn), (
+            f"estimated (radius {o.normal_radius:g} mm, max {o.normal_max_nn} neighbours)"
+        )
+    if o.orient == "centroid":
+        if scan.is_mesh and how.startswith("area"):
+            # Triangle winding already orients the normals consistently; flip them all if most point inwards.
+            if np.einsum("ij,ij->i", n, scan.points - scan.points.mean(0)).mean() < 0:
+                n = -n
+            how += ", winding kept, outward on average"
+        else:
+            n = orient_normals(scan.points, n, "centroid")
+            how += ", oriented away from the centroid"
+    elif o.orient == "viewpoint":
+        n = orient_normals(scan.points, n, "viewpoint", o.viewpoint)
+        how += f", oriented towards {list(o.viewpoint)}"
+    elif o.orient == "tangent":
+        o3d = require("open3d", "scan", "normal orientation")
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan.points))
+        pc.normals = o3d.utility.Vector3dVector(n)
+        try:
+            pc.orient_normals_consistent_tangent_plane(int(o.tangent_k))
+        except RuntimeError as exc:  # Open3D's Qhull step fails on degenerate (e.g. cospherical) input
+            raise FacemorphError(
+                f"{scan.path or 'scan'}: consistent tangent-plane orientation failed ({str(exc).splitlines()[0]}); "
+                "use orient='centroid' or 'viewpoint'"
+            ) from exc
+        n = np.asarray(pc.normals).copy()
+        if np.einsum("ij,ij->i", n, scan.points - scan.points.mean(0)).mean() < 0:
+            n = -n
+        how += f", consistent tangent planes (k {o.tangent_k}), outward on average"
+    return scan.replace(normals=n), how
