@@ -4,6 +4,7 @@
     facemorph convert IN OUT [--field NAME] [--group NAME] [--resolution N]
     facemorph example {shell,box} -o OUT [--shape N N N]
     facemorph fit-surface MESH POINTS --group NAME -o OUT.exf [--json] [key=value ...]
+    facemorph synthetic {sag,cheek} MESH -o POINTS.npy [--points N] [--noise MM]
     facemorph embed --host-ref A.exf --host-deformed B.exf SLAVE... -o OUTDIR
     facemorph register --scan S --scan-landmarks L --model M --model-landmarks LM -o T.json
 
@@ -266,6 +267,19 @@ def _cmd_embed(args) -> int:
     return 0
 
 
+def _cmd_synthetic(args) -> int:
+    """``facemorph synthetic``: a noisy skin scan of a known, exactly volume-preserving deformation."""
+    from .io.points import write_points
+    from .synthetic import make_case
+
+    mesh = _read(args.mesh, args.field)
+    case = make_case(args.case, mesh=mesh, n_points=args.points, noise=args.noise, seed=args.seed, skin=args.group)
+    out = write_points(case.points.numpy(), args.output)
+    print(f"wrote {out}: {args.points} points of the '{args.case}' deformation of group '{args.group}', "
+          f"noise {args.noise} mm")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for documentation and tests)."""
     common = argparse.ArgumentParser(add_help=False)
@@ -361,6 +375,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="slave points outside the host: error (default), nearest boundary point, or extrapolate")
     q.add_argument("--field", default="coordinates", help="coordinate field (default: coordinates)")
     q.set_defaults(func=_cmd_embed)
+    q = sub.add_parser("synthetic", parents=[common], help="make a synthetic skin scan of a known deformation",
+                       description="Sample a face group of MESH area-uniformly after a known, exactly volume-"
+                       "preserving deformation (sag: prone-gravity-like; cheek: a puffing cheek), with Gaussian noise.")
+    q.add_argument("case", choices=["sag", "cheek"], help="the deformation")
+    q.add_argument("mesh", help="reference mesh (.exf) with the face group and a 'deep' group")
+    q.add_argument("-o", "--output", required=True, help="points (.npy or .csv)")
+    q.add_argument("--group", default="skin", help="face group to sample (default: skin)")
+    q.add_argument("--points", type=int, default=5000, help="number of points (default 5000)")
+    q.add_argument("--noise", type=float, default=0.2, help="Gaussian noise in mm (default 0.2)")
+    q.add_argument("--seed", type=int, default=0, help="random seed")
+    q.add_argument("--field", default="coordinates", help="coordinate field (default: coordinates)")
+    q.set_defaults(func=_cmd_synthetic)
     return p
 
 
