@@ -70,19 +70,22 @@ def main() -> None:
                 y.sum().backward()
 
             row[f"{name}_points_per_s"] = n / _best(run, args.repeat)
-            A = mesh.basis_matrix(el, xi, derivs)
-            At = A.to_sparse_coo().t().coalesce().to_sparse_csr()
-            ones = torch.ones(A.shape[0], 3, dtype=dtype, device=dev)
+            # The bound, built in blocks of 1e5 points (a 1e6-point matrix with derivatives would need more
+            # memory than this machine has); its time is the sum over the blocks.
             p = mesh.params.detach()
+            t_bound = 0.0
+            for s in range(0, n, 100_000):
+                A = mesh.basis_matrix(el[s : s + 100_000], xi[s : s + 100_000], derivs)
+                At = A.to_sparse_coo().t().coalesce().to_sparse_csr()
+                ones = torch.ones(A.shape[0], 3, dtype=dtype, device=dev)
 
-            def bound(A=A, At=At, ones=ones):
-                y = A @ p
-                gr = At @ ones
-                return y, gr
+                def bound(A=A, At=At, ones=ones):
+                    return A @ p, At @ ones
 
-            row[f"{name}_bound_points_per_s"] = n / _best(bound, args.repeat)
+                t_bound += _best(bound, args.repeat)
+                del A, At, ones
+            row[f"{name}_bound_points_per_s"] = n / t_bound
             row[f"{name}_ratio_to_bound"] = row[f"{name}_points_per_s"] / row[f"{name}_bound_points_per_s"]
-            del A, At
         out["results"].append(row)
 
     def vol():

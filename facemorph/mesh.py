@@ -412,7 +412,7 @@ class HermiteMesh:
             for s in range(0, max(len(elements), 1), chunk):
                 e, x = elements[s : s + chunk], xi[s : s + chunk]
                 B = hermite.tensor_basis(self.basis, x, derivs)  # (n, M, L)
-                outs.append(torch.bmm(B, Xf[e]))  # (n, M, B*3)
+                outs.append(torch.bmm(B, Xf.index_select(0, e)))  # (n, M, B*3); index_select: fast backward
             out = torch.cat(outs, 0) if outs else Xf.new_zeros(0, len(derivs), Xf.shape[-1])
             out = out.reshape(len(elements), len(derivs), -1, 3).permute(2, 0, 1, 3)
             out = out.reshape(*batch, len(elements), len(derivs), 3)

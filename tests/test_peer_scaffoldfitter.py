@@ -1,0 +1,67 @@
+"""Smoke version of ``bench/peer_scaffoldfitter.py``: facemorph and ABI's scaffoldfitter on one small problem.
+
+A 3 × 2 × 1 scaffoldmaker box (120 × 80 × 15 mm), a volume-preserving 5 mm shear bump, 1000 noisy skin
+points. Checks that both peers run end to end through their EX files (Zinc writes, ``read_ex`` reads) and
+that facemorph keeps the volume where scaffoldfitter (no volume term) does not. No timing assertions: the
+machine is shared. Skipped without cmlibs-zinc, scaffoldmaker and scaffoldfitter.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+for _mod in ("cmlibs.zinc", "scaffoldmaker", "scaffoldfitter"):
+    pytest.importorskip(_mod)
+
+_BENCH = Path(__file__).resolve().parents[1] / "bench" / "peer_scaffoldfitter.py"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("peer_scaffoldfitter", _BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_truth_distance_is_exact_on_the_surface(bench, rng):
+    """Points on the deformed surface are at distance 0; offsets along the normal are recovered."""
+    import numpy as np
+
+    pts = bench.sample_skin(200, 5.0, 0.0, rng)
+    assert np.abs(bench.truth_distance(pts, 5.0)).max() < 1e-9
+    gx, gy = bench.bump_grad(pts[:, 0], pts[:, 1], 5.0)
+    n = np.stack([-gx, -gy, np.ones_like(gx)], 1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    d = bench.truth_distance(pts + 0.3 * n, 5.0)
+    np.testing.assert_allclose(d, 0.3, atol=1e-6)
+
+
+def test_peers_smoke(bench, tmp_path):
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        prob = bench.Problem(str(tmp_path), elements=(3, 2, 1), n_points=1000, seed=1, n_material=(200, 100))
+        assert abs(prob.V0 - 120 * 80 * 15) < 1e-6 * prob.V0
+        sf = dict(bench.SF_SETTINGS, iterations=1)
+        res = bench.compare(prob, repeat=1, sf_settings=sf, one_iteration=False)
+    finally:
+        torch.set_num_threads(threads)
+    fm, sfr = res["facemorph"], res["scaffoldfitter"]
+    for r in (fm, sfr):
+        assert r["time_s"] > 0 and r["min_jacobian"] > 0
+        # both fit to the noise level (0.2 mm; a 40 mm bicubic element adds model error)
+        assert r["data_rms"] < 0.35, r
+        assert r["material_rms"] < 1.0, r
+    # the fitted scaffoldfitter file, read by read_ex, agrees with scaffoldfitter's own RMS
+    assert abs(sfr["data_rms"] - sfr["own_rms"]) < 5e-3 * sfr["own_rms"]
+    assert abs(fm["volume_change_percent"]) < 0.01
+    assert abs(fm["volume_change_percent"]) < abs(sfr["volume_change_percent"])
+    assert res["speedup"] > 0
