@@ -604,3 +604,44 @@ def test_embed_by_search_and_embed_many():
                                    atol=1e-8, rtol=0)
     firsts = many.transfer_first_order(moved)
     assert firsts["sheet"].params.shape == sheet.params.shape
+
+
+def test_full_transfer_vs_first_order_on_the_puffing_cheek_case():
+    """The paper's puffing-cheek case: a muscle-like slave inside the cheek of the face patch, the host
+    deformed by the exactly volume-preserving cheek bulge. Against the true deformed slave (the composed map's
+    exact derivatives), the full transfer is closer than the first-order rule (paper eq. 5–6 only)."""
+    from facemorph.builders import shell_map, structured_mesh
+    from facemorph.synthetic import cheek_map
+
+    shell = shell_map()
+    bulge = cheek_map()
+    host = structured_mesh(shell, (10, 8, 2))
+    host_def = structured_mesh(lambda s: bulge(shell(s)), (10, 8, 2))
+    lo = torch.tensor([0.2, 0.25, 0.3], dtype=torch.float64)
+    hi = torch.tensor([0.45, 0.5, 0.7], dtype=torch.float64)
+    sub = lambda s: lo + s * (hi - lo)  # noqa: E731
+    slave = structured_mesh(lambda s: shell(sub(s)), (4, 3, 1), groups=False)
+    truth = structured_mesh(lambda s: bulge(shell(sub(s))), (4, 3, 1), groups=False)
+    emb = embed(host, slave)
+    full, first = emb.transfer(host_def), emb.transfer_first_order(host_def)
+    rows = {"value": [0], "first": [1, 2, 4], "second": [3, 5, 6], "third": [7]}
+    report = {}
+    for name, labels in rows.items():
+        sel = torch.as_tensor(np.isin(slave.param_label, labels))
+        err = lambda m: float((m.params[sel] - truth.params[sel]).norm(dim=-1).pow(2).mean().sqrt())  # noqa: E731
+        ref = float(truth.params[sel].norm(dim=-1).pow(2).mean().sqrt())
+        report[name] = (err(full) / ref, err(first) / ref)
+    print("cheek case, relative nodal RMS error (full, first-order):", {k: tuple(f"{x:.2e}" for x in v) for k, v in report.items()})
+    assert report["value"][0] == pytest.approx(report["value"][1])  # positions: the same rule
+    assert report["first"][0] == pytest.approx(report["first"][1])
+    assert report["second"][0] < 0.2 * report["second"][1]
+    assert report["third"][0] < 0.2 * report["third"][1]
+    # and inside the slave elements
+    g = torch.Generator().manual_seed(7)
+    el = torch.randint(0, slave.n_elements, (500,), generator=g)
+    xi = torch.rand(500, 3, dtype=torch.float64, generator=g)
+    tx = truth.evaluate(el, xi)
+    e_full = float((full.evaluate(el, xi) - tx).norm(dim=-1).pow(2).mean().sqrt())
+    e_first = float((first.evaluate(el, xi) - tx).norm(dim=-1).pow(2).mean().sqrt())
+    print(f"cheek case, interior RMS position error: full {e_full:.3e} mm, first-order {e_first:.3e} mm")
+    assert e_full < e_first
