@@ -14,25 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import time
 
 import torch
 
 from facemorph.builders import shell_mesh
-
-
-def _best(fn, repeat):
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeat):
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        fn()
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        ts.append(time.perf_counter() - t)
-    return min(ts)
+from _common import best_time
 
 
 def main() -> None:
@@ -69,7 +55,7 @@ def main() -> None:
                 y = mesh.evaluate(el, xi, derivs, params=u)
                 y.sum().backward()
 
-            row[f"{name}_points_per_s"] = n / _best(run, args.repeat)
+            row[f"{name}_points_per_s"] = n / best_time(run, args.repeat)
             # The bound, built in blocks of 1e5 points (a 1e6-point matrix with derivatives would need more
             # memory than this machine has); its time is the sum over the blocks.
             p = mesh.params.detach()
@@ -82,7 +68,7 @@ def main() -> None:
                 def bound(A=A, At=At, ones=ones):
                     return A @ p, At @ ones
 
-                t_bound += _best(bound, args.repeat)
+                t_bound += best_time(bound, args.repeat)
                 del A, At, ones
             row[f"{name}_bound_points_per_s"] = n / t_bound
             row[f"{name}_ratio_to_bound"] = row[f"{name}_points_per_s"] / row[f"{name}_bound_points_per_s"]
@@ -92,7 +78,7 @@ def main() -> None:
         u.grad = None
         mesh.volume(params=u).backward()
 
-    t = _best(vol, args.repeat)
+    t = best_time(vol, args.repeat)
     out["volume_grad_elements_per_s"] = mesh.n_elements / t
     out["volume_grad_s"] = t
     print(json.dumps(out))

@@ -20,26 +20,12 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import time
 
 import torch
 
 from facemorph.builders import shell_map, shell_mesh, structured_mesh
 from facemorph.hostmesh import embed
-
-
-def _best(fn, repeat: int) -> float:
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeat):
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        fn()
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        ts.append(time.perf_counter() - t)
-    return min(ts)
+from _common import best_time
 
 
 def main() -> None:
@@ -67,20 +53,20 @@ def main() -> None:
     def do_embed():
         holder["emb"] = embed(host, slave)
 
-    t_embed = _best(do_embed, 1)
+    t_embed = best_time(do_embed, 1)
     emb = holder["emb"]
-    t_build = _best(lambda: embed(host, slave, elements=emb.elements, xi=emb.xi), args.repeat)
-    t_direct = _best(lambda: emb.transfer_params(moved, "direct"), args.repeat)
-    t_matrix = _best(lambda: emb.transfer_params(moved), args.repeat)
+    t_build = best_time(lambda: embed(host, slave, elements=emb.elements, xi=emb.xi), args.repeat)
+    t_direct = best_time(lambda: emb.transfer_params(moved, "direct"), args.repeat)
+    t_matrix = best_time(lambda: emb.transfer_params(moved), args.repeat)
     u = moved.params.clone().requires_grad_(True)
 
     def fwd_bwd():
         u.grad = None
         emb.transfer_params(u).square().sum().backward()
 
-    t_matrix_grad = _best(fwd_bwd, args.repeat)
+    t_matrix_grad = best_time(fwd_bwd, args.repeat)
     ub = moved.params.expand(args.batch, *moved.params.shape).contiguous()
-    t_batch = _best(lambda: emb.transfer_params(ub), args.repeat)
+    t_batch = best_time(lambda: emb.transfer_params(ub), args.repeat)
     err = float((emb.transfer_params(moved) - emb.transfer_params(moved, "direct")).abs().max())
     out = {
         "bench": "transfer",
