@@ -138,6 +138,31 @@ def quadratic_from_points(
     b = torch.zeros(nb * E, L, 3, dtype=mesh.dtype, device=mesh.device)
     c = torch.zeros(nb, dtype=mesh.dtype, device=mesh.device)
     offs = (torch.arange(nb, device=mesh.device) * E)[:, None]
+    key_all = (eb + offs).reshape(-1)
+    counts = torch.bincount(key_all, minlength=nb * E)
+    n_max = int(counts.max()) if N else 0
+    if N and nb * E * n_max * M <= 4 * nb * N * M + (1 << 16):
+        # Rows grouped by element and padded to the fullest element: H_e = B_eᵀ W B_e as one batched matmul
+        # instead of scattering N outer products of size L × L.
+        order = torch.argsort(key_all, stable=True)
+        ks = key_all[order]
+        start = torch.cumsum(counts, 0) - counts
+        slot = torch.arange(len(ks), device=mesh.device) - start[ks]
+        B = hermite.tensor_basis(mesh.basis, xb.reshape(-1, xb.shape[-1])[order], derivs)  # (nb·N, M, L)
+        ww = wb.reshape(-1, M)[order]
+        tt = tb.reshape(-1, M, 3)[order]
+        Bp = torch.zeros(nb * E, n_max, M, L, dtype=mesh.dtype, device=mesh.device)
+        Bp[ks, slot] = B
+        Wp = torch.zeros(nb * E, n_max, M, dtype=mesh.dtype, device=mesh.device)
+        Wp[ks, slot] = ww
+        Tp = torch.zeros(nb * E, n_max, M, 3, dtype=mesh.dtype, device=mesh.device)
+        Tp[ks, slot] = tt
+        Bf = Bp.reshape(nb * E, n_max * M, L)
+        BWf = (Bp * Wp[..., None]).reshape(nb * E, n_max * M, L)
+        H = BWf.transpose(1, 2) @ Bf
+        b = BWf.transpose(1, 2) @ Tp.reshape(nb * E, n_max * M, 3)
+        c = (wb * (tb**2).sum(-1)).sum((1, 2))
+        return ElementQuadratic(H.reshape(*batch, E, L, L), b.reshape(*batch, E, L, 3), c.reshape(batch))
     for s in range(0, N, chunk):
         B = hermite.tensor_basis(mesh.basis, xb[:, s : s + chunk], derivs)  # (nb, n, M, L)
         ww = wb[:, s : s + chunk]

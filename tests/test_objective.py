@@ -152,3 +152,18 @@ def test_bad_targets(mesh):
         data_term(mesh, el, xi, t)
     with pytest.raises(MeshError, match="shapes disagree"):
         data_term(mesh, el, xi, torch.zeros(4, 3, dtype=torch.float64))
+
+
+def test_grouped_and_scattered_assembly_agree():
+    """Evenly spread points take the grouped (padded, batched-matmul) assembly; points crowded into one
+    element of a 200-element mesh take the scatter path. Both equal direct evaluation."""
+    mesh = shell_mesh((20, 10, 1))
+    el, xi, g = _points(mesh, 1000)
+    pts = torch.randn(1000, 3, generator=g, dtype=torch.float64) * 20
+    u = _perturbed(mesh, g)
+    crowded = torch.zeros_like(el)
+    crowded[:3] = torch.tensor([1, 2, 3])
+    for e in (el, crowded):
+        q = quadratic_from_points(mesh, e, xi, pts)
+        direct = ((mesh.evaluate(e, xi, params=u) - pts) ** 2).sum()
+        torch.testing.assert_close(q(mesh, u), direct, rtol=1e-10, atol=1e-8)
