@@ -221,6 +221,13 @@ def _cmd_fit_surface(args) -> int:
     return 0
 
 
+def _cmd_fit(args) -> int:
+    """``facemorph fit``: a YAML-configured, resumable fitting run (:mod:`facemorph.run`)."""
+    from .run import cli_fit
+
+    return cli_fit(args)
+
+
 def _cmd_embed(args) -> int:
     """``facemorph embed``: carry a host's deformation into slave meshes / point sets / triangle meshes."""
     import numpy as np
@@ -362,6 +369,22 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     q.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     q.set_defaults(func=_cmd_fit_surface)
+
+    q = sub.add_parser("fit", parents=[common], help="run a YAML-configured, resumable fit (model, scan, muscles)",
+                       description="Fit a face model (host + embedded muscles) to a scan as CONFIG (YAML, see "
+                       "facemorph.runconfig and configs/) describes, with key=value overrides of dotted keys (e.g. "
+                       "fit.volume_local=10 scan.synthetic.points=2000). Writes a run directory: resolved config, "
+                       "versions, log, per-round metrics.jsonl, checkpoints, the customized meshes (EX, VTK), "
+                       "metrics.json (Table 1), figures, and DONE last. Exit codes: 0 done, 2 bad config or input, "
+                       "3 the fit failed (diverged or inverted elements).")
+    q.add_argument("config", help="run config (.yaml)")
+    q.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides (dotted keys, YAML values)")
+    q.add_argument("--resume", action="store_true", help="continue a run from its last checkpoint (the run in "
+                   "--run-dir or output.dir, else the latest runs/<name>-*)")
+    q.add_argument("--run-dir", default=None, metavar="DIR", help="run directory (default: output.dir, else "
+                   "runs/<name>-<YYYYmmdd-HHMMSS>)")
+    q.add_argument("-q", "--quiet", action="store_true", help="no progress bar or table: print the run directory only")
+    q.set_defaults(func=_cmd_fit)
 
     q = sub.add_parser("embed", parents=[common], help="carry a host's deformation into embedded meshes/points",
                        description="Embed each SLAVE in the reference host (material coordinates found once) and "

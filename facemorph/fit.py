@@ -228,6 +228,7 @@ def fit_surface(
     attachments: tuple[Tensor, Tensor, Tensor] | None = None,
     truth: Callable[[HermiteMesh], float] | None = None,
     callback: Callable[[dict], None] | None = None,
+    initial: Tensor | None = None,
     device=None,
     dtype: torch.dtype = torch.float64,
 ) -> FitResult:
@@ -241,6 +242,9 @@ def fit_surface(
         attachments: optional ``(elements (A,), xi (A, 3), targets (A, 3))``: material points pulled to targets.
         truth: optional function of the fitted mesh returning a material-point RMS error (recorded per round).
         callback: called with each history record (a dict) after every outer iteration.
+        initial: optional ``(P, 3)`` parameters to start from (e.g. a checkpoint of an earlier round) while
+            ``mesh`` stays the reference of the volume and smoothing terms; held rows keep ``mesh``'s values.
+            ``metrics["rms_initial"]`` is always the reference's, ``metrics["rms_start"]`` the start's.
         device, dtype: where and in what precision to fit (float64 on the CPU by default).
 
     Returns:
@@ -272,6 +276,13 @@ def fit_surface(
     free = torch.as_tensor(free_rows(ref, opts.fixed), device=ref.device)
     if len(free) == 0:
         raise MeshError("every parameter is held fixed: nothing to fit")
+    u_start = u0
+    if initial is not None:
+        init = torch.as_tensor(initial, dtype=dtype, device=ref.device).detach()
+        if init.shape != u0.shape or not bool(torch.isfinite(init).all()):
+            raise MeshError(f"initial parameters must be finite with shape {tuple(u0.shape)}, got {tuple(init.shape)}")
+        u_start = u0.index_copy(0, free, init[free])
+        ref.with_params(u_start).check_inverted(opts.check_samples)
     J0, gw, V0 = reference_jacobians(ref)
     smooth = smoothing_term(ref, faces, opts.alpha, opts.beta)
     if opts.volume_smoothing:
@@ -299,7 +310,7 @@ def fit_surface(
     def params_of(y: Tensor) -> Tensor:
         packed = torch.zeros(pre["n_slots"], 3, dtype=dtype, device=ref.device).index_copy(0, pre["slot"], y)
         step = (pre["S"] @ packed.reshape(pre["S"].shape[0], -1, 3)).reshape(-1, 3).index_select(0, pre["slot"])
-        return u0.index_copy(0, free, u0[free] + step)
+        return u_start.index_copy(0, free, u_start[free] + step)
 
     smooth_u = smooth.unshifted(ref)
     zero_q = ElementQuadratic(torch.zeros_like(smooth.H), torch.zeros_like(smooth.b), torch.zeros_like(smooth.c))
@@ -333,13 +344,23 @@ def fit_surface(
     history: list[dict] = []
     cur = ref
     proj, w, mcur = proj0, w0, m0
+    if initial is not None:
+        cur = ref.with_params(u_start)
+        with torch.no_grad():
+            proj = project_to_faces(cur, pts, faces=faces, resolution=opts.resolution)
+        w = _weights(proj, opts, base_w, nrm)
+        mcur = projection_metrics(proj, w)
+        if mcur["points_used"] == 0:
+            raise MeshError("no data point is usable from the initial parameters")
+    m_start = mcur
+    # The preconditioner comes from the reference's projections, also when starting elsewhere (initial=):
+    # a run continued from a checkpoint then takes exactly the steps an uninterrupted one does.
+    set_preconditioner([data_term(ref, proj0.elements, proj0.xi, pts, w0), smooth] + ([attach] if attach is not None else []))
     f_initial = None
-    prev_rms = m0["rms"]
+    prev_rms = mcur["rms"]
     for outer in range(opts.max_outer):
         t_it = time.perf_counter()
         data = data_term(ref, proj.elements, proj.xi, pts, w)
-        if outer == 0:
-            set_preconditioner([data, smooth] + ([attach] if attach is not None else []))
         # All quadratic terms merged into one form for the inner solve (terms stay separate for reporting).
         quad = data + smooth_u + (attach if attach is not None else zero_q)
         opt = torch.optim.LBFGS(
@@ -366,7 +387,7 @@ def fit_surface(
             tv = {k: float(v) for k, v in terms(u, data).items()}
             total = sum(tv.values())
             if f_initial is None:
-                f_initial = max(float(sum(terms(u0, data).values())), 1e-300)
+                f_initial = max(float(sum(terms(u_start, data).values())), 1e-300)
             if not all(math.isfinite(v) for v in tv.values()) or not bool(torch.isfinite(u).all()):
                 raise FitError(f"fit diverged at outer iteration {outer + 1}: non-finite objective or parameters", history)
             if total > opts.divergence_factor * f_initial:
@@ -417,6 +438,7 @@ def fit_surface(
     metrics = {
         "rms_initial": m0["rms"],
         "max_initial": m0["max"],
+        "rms_start": m_start["rms"],
         "rms_final": mcur["rms"],
         "max_final": mcur["max"],
         "points_used": mcur["points_used"],

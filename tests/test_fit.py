@@ -132,3 +132,17 @@ def test_inverted_elements_raise_fit_error():
     with pytest.raises(FitError, match="inverted") as info:
         fit_surface(m, case.points, FitOptions(volume_local=0.0, attachment_weight=1e4, max_outer=3), attachments=(ae, axi, outward))
     assert info.value.elements
+
+
+def test_rounds_from_initial_parameters_equal_one_multi_round_fit(sag):
+    """Two rounds in one call equal one round, then one more started from its parameters (``initial=``):
+    what makes a resumed run end where an uninterrupted one does."""
+    opts = dict(max_outer=2, max_inner=30, tol=0.0)
+    both = _fit(sag, **opts)
+    first = _fit(sag, **{**opts, "max_outer": 1})
+    second = fit_surface(sag.mesh, sag.points, FitOptions(**{**opts, "max_outer": 1}), attachments=sag.attachments,
+                         initial=first.mesh.params)
+    torch.testing.assert_close(second.mesh.params, both.mesh.params, rtol=0, atol=1e-9)
+    assert second.metrics["rms_initial"] == both.metrics["rms_initial"]
+    assert second.metrics["rms_start"] == pytest.approx(first.metrics["rms_final"])
+    assert second.metrics["volume_change_percent"] == pytest.approx(both.metrics["volume_change_percent"], abs=1e-9)

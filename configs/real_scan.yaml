@@ -1,0 +1,28 @@
+# A real scan: menpo3d's textured face scan james.obj with its 68 landmarks (fetched from PyPI once by
+# facemorph.data.james()), registered to the face model on its landmarks (similarity) and refined by ICP,
+# then fitted. The face model is facemorph.template's fsaverage head with embedded muscles; until that
+# module is installed this config stops with exit code 2 and says so, before making a run directory.
+# With your own model and scan instead:
+#   facemorph fit configs/real_scan.yaml model.builtin=null model.host=host.exf model.muscles=muscles/ \
+#       scan.dataset=null scan.path=scan.ply scan.landmarks=scan.csv registration.model_landmarks=model.csv
+include: base.yaml
+name: real_scan
+model:
+  builtin: fsaverage
+scan:
+  dataset: james
+  units: mm
+  max_points: 20000
+registration:
+  model_landmarks: auto    # the face model's landmarks (else the host's EX markers)
+  scale: true              # similarity: the scan is another person
+  strict_names: false      # the scan has more landmarks than the model (68 vs a dozen): use the shared ones
+  icp: true
+  icp_max_distance: 5.0
+fit:
+  cutoff: 10.0             # mm: scan points farther from the skin (hair, neck, ears) are ignored
+  robust: huber
+  robust_scale: 1.0
+  max_outer: 15
+transfer:
+  outside: nearest         # a real model's muscles may touch the host's boundary

@@ -1,0 +1,983 @@
+"""YAML-configured, resumable fitting runs: ``facemorph fit CONFIG [key=value ...] [--resume]``.
+
+:func:`run` takes a :class:`~facemorph.runconfig.RunConfig` (or a config file) through the whole pipeline,
+model → scan (→ registration) → surface fit → host-mesh transfer → outputs, and records it in a run
+directory (default ``runs/<name>-<YYYYmmdd-HHMMSS>``)::
+
+    config.resolved.yaml   the config with every default and absolute paths (loads back to the same config)
+    versions.json          python, torch, numpy, facemorph (and its git commit), scipy, pyvista, vtk, zinc, ...
+    run.log                the log (INFO and up), appended to by a resumed run
+    metrics.jsonl          one JSON line per ICP round (the fit's history record, plus run-level fields)
+    checkpoint.pt          after every round (atomic): host parameters, round, history, convergence
+    scan_points.npy        the data points in the model's frame (after registration); transform.json if any
+    reference/             the reference host and muscles (EX)
+    host.exf .vtu          the customized host (the .vtu with point data ``displacement``)
+    host_<group>.vtp       its fitted surface, point data ``projection_error`` and ``displacement``
+    muscles/<name>.*       the customized muscles (.exf .vtu .vtp; point data ``displacement``, ``error``)
+    figures/*.png          skin_error, muscles, muscle_<name>, convergence (facemorph.vis)
+    metrics.json           the paper's Table 1 (per structure) and the fit's metrics; metrics.md, the table
+    DONE                   written last; a run without it (and without metrics.json) is incomplete.
+                           FAILED holds the reason of a failed fit (exit code 3)
+
+Missing or malformed inputs (config keys, files, groups, muscles outside the host) are found before the run
+directory is made.
+
+**Rounds and resuming.** A run is a deterministic sequence of ICP rounds. Round k is one call of
+:func:`facemorph.fit.fit_surface` with ``max_outer=1`` that starts from the mesh of round k − 1: it
+projects the data onto that mesh, minimises with a fresh L-BFGS, and returns the next mesh. The checkpoint
+after round k holds that mesh's parameters exactly, so a run that is killed and resumed (``--resume``, or
+:func:`run` with ``resume=True``) performs the same calls on the same numbers as one that was not, and ends
+with the same parameters to the last bit on the same machine and thread count (``tests/test_run.py``
+checks 1e-12); ``--resume`` with a larger
+``fit.max_outer`` continues a finished run as if it had been asked for more rounds from the start. Only
+``fit.max_outer``, ``name`` and ``output.*`` may change on resume; any other difference is an error. The
+ICP stopping rule is fit_surface's (data RMS change below ``fit.tol``).
+
+Each round is one ``fit_surface`` call with ``max_outer=1`` started from the checkpointed parameters
+(``initial=``) while the original model stays the reference of the volume and smoothing terms, so a run of
+N rounds is ``fit_surface(max_outer=N)`` round by round (``tests/test_fit.py`` checks the equality).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import logging.handlers
+import math
+import os
+import platform
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .config import ConfigError
+from .errors import FacemorphError, MeshError
+from .fit import FitError, FitOptions, fit_surface
+from .mesh import HermiteMesh
+from .runconfig import (
+    RESUMABLE_KEYS,
+    RunConfig,
+    check_inputs,
+    config_to_dict,
+    dump_config,
+    load_config,
+    with_overrides,
+)
+
+__all__ = ["run", "prepare", "RunResult", "Inputs", "Truth", "shell_face_model", "package_versions", "table_markdown",
+           "cli_fit", "CHECKPOINT_VERSION"]
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_VERSION = 1
+_RUNS_ROOT = "runs"
+
+
+# ------------------------------------------------------------------------------------------------ model
+def shell_face_model(shape: Sequence[int] = (8, 6, 1)) -> tuple[HermiteMesh, dict[str, HermiteMesh]]:
+    """The builtin model: :func:`~facemorph.builders.shell_mesh` (groups ``skin``, ``deep``) as the host and
+    two tricubic Hermite muscles embedded in it, built over sub-boxes of the shell's grid coordinates:
+
+    - ``zygomaticus``: an oblique strip from the mouth corner up to the cheekbone (4 × 1 × 1 elements);
+    - ``orbicularis_oris``: a band across the mouth (3 × 1 × 1 elements).
+
+    Both lie in the middle of the shell's thickness (grid ξ₃ 0.35–0.65), well inside the host.
+    """
+    from .builders import shell_map, shell_mesh, structured_mesh
+
+    host = shell_mesh(tuple(shape))
+    phi = shell_map()
+
+    def box(origin, a, b, c):
+        o = torch.tensor(origin, dtype=torch.float64)
+        A = torch.tensor([a, b, c], dtype=torch.float64)  # rows: grid vectors of the muscle's s1, s2, s3
+        return lambda s: phi(o.to(s) + s @ A.to(s))
+
+    muscles = {
+        "zygomaticus": structured_mesh(box((0.45, 0.30, 0.35), (-0.20, 0.30, 0.0), (-0.06, -0.04, 0.0), (0.0, 0.0, 0.30)),
+                                       (4, 1, 1)),
+        "orbicularis_oris": structured_mesh(box((0.38, 0.14, 0.35), (0.24, 0.0, 0.0), (0.0, 0.12, 0.0), (0.0, 0.0, 0.30)),
+                                            (3, 1, 1)),
+    }
+    return host, muscles
+
+
+@dataclass
+class _Model:
+    host: HermiteMesh
+    muscles: dict[str, HermiteMesh]
+    landmarks: dict[str, np.ndarray] | None  # model landmarks (mm) from a face model, if any
+    source: str
+    canonical: Callable | None = None  # renames scan landmarks to the face model's names (template)
+
+
+def _face_model_landmarks(model) -> dict[str, np.ndarray] | None:
+    """A FaceModel's landmarks as positions ``{name: (3,)}`` (mm) on its host, or None."""
+    if hasattr(model, "landmark_positions"):
+        return dict(model.landmark_positions()) or None
+    lms = getattr(model, "landmarks", None)
+    return {k: np.asarray(v, dtype=np.float64).reshape(3) for k, v in dict(lms).items()} if lms else None
+
+
+def _template(what: str):
+    try:
+        from . import template  # noqa: F401  (written separately; may not be installed yet)
+    except ImportError as exc:
+        raise ConfigError(f"{what} needs facemorph.template (the face model built from fsaverage), which is not "
+                          f"available in this installation ({exc})") from None
+    return template
+
+
+def _load_model(cfg: RunConfig) -> _Model:
+    from .io import read_mesh
+
+    m = cfg.model
+    if m.builtin == "shell":
+        host, muscles = shell_face_model(m.shape)
+        return _Model(host, muscles, None, f"builtin shell {list(m.shape)}")
+    if m.builtin == "fsaverage" or m.folder:
+        what = "model.builtin: fsaverage" if m.builtin else "model.folder"
+        tpl = _template(what)
+        fm = tpl.fsaverage_face_model() if m.builtin else tpl.FaceModel.read(m.folder)
+        return _Model(fm.host, dict(fm.muscles), _face_model_landmarks(fm), m.builtin or m.folder,
+                      getattr(tpl, "canonical_landmarks", None))
+    host = read_mesh(m.host, field=m.field)
+    muscles: dict[str, HermiteMesh] = {}
+    for p in m.muscles:
+        path = Path(p)
+        files = sorted(path.glob("*.exf")) if path.is_dir() else [path]
+        for f in files:
+            if f.stem in muscles:
+                raise ConfigError(f"{cfg.where('model.muscles')}: model.muscles: two muscles named {f.stem!r} ({f})")
+            muscles[f.stem] = read_mesh(f, field=m.field)
+    return _Model(host, muscles, None, m.host)
+
+
+# ------------------------------------------------------------------------------------------------ scan
+@dataclass
+class Truth:
+    """A known deformation (synthetic scans): ``phi`` maps reference positions (mm) to true positions.
+
+    ``material`` holds host material points ``(elements (M,), xi (M, 3))`` for the material-point RMS.
+    """
+
+    phi: Callable[[Tensor], Tensor]
+    material: tuple[Tensor, Tensor]
+    name: str
+
+    def positions(self, reference: HermiteMesh, elements: Tensor, xi: Tensor) -> Tensor:
+        """True deformed positions ``(N, 3)`` of material points of ``reference``."""
+        with torch.no_grad():
+            return self.phi(reference.evaluate(elements, xi).detach())
+
+    def rms(self, reference: HermiteMesh, mesh: HermiteMesh, elements: Tensor, xi: Tensor, target=None) -> float:
+        """RMS distance (mm) between ``mesh`` and the truth at material points of ``reference``."""
+        target = self.positions(reference, elements, xi) if target is None else target
+        with torch.no_grad():
+            x = mesh.evaluate(elements.to(mesh.device), xi.to(mesh.device, mesh.dtype))
+            return float((x - target.to(x)).pow(2).sum(-1).mean().sqrt())
+
+
+@dataclass
+class Inputs:
+    """What a run fits, read and checked before any run directory is made (:func:`prepare`)."""
+
+    host: HermiteMesh
+    muscles: dict[str, HermiteMesh]
+    points: Tensor  # (N, 3) float64 mm, in the model's frame
+    normals: Tensor | None
+    attachments: tuple[Tensor, Tensor, Tensor] | None
+    truth: Truth | None
+    transform: Any | None  # facemorph.registration.Transform (scan -> model) or None
+    muscle_data: dict[str, np.ndarray]  # {muscle: (K, 3)} segmented muscle data in the model's frame
+    embedded: Any | None  # facemorph.hostmesh.EmbeddedSet of the muscles in the reference host
+    device: torch.device
+    dtype: torch.dtype
+    scan_source: str
+    model_source: str
+
+    @property
+    def digest(self) -> str:
+        """SHA-256 of the data points (float64 bytes): a resumed run must fit the same data."""
+        return hashlib.sha256(self.points.detach().cpu().double().contiguous().numpy().tobytes()).hexdigest()
+
+
+def _centre(mesh: HermiteMesh) -> Tensor:
+    pos = mesh.params.detach()[torch.as_tensor(mesh.param_label == 0)]
+    return 0.5 * (pos.min(0).values + pos.max(0).values)
+
+
+def _synthetic(cfg: RunConfig, host: HermiteMesh):
+    from .synthetic import make_case
+
+    s = cfg.scan.synthetic
+    group = cfg.fit.group
+    for g in (group, "deep"):
+        if g not in host.groups:
+            raise ConfigError(f"{cfg.where('scan.synthetic')}: scan.synthetic needs the host's face groups "
+                              f"{group!r} (fit.group) and 'deep'; the host has {sorted(host.groups)}")
+    seed = cfg.seed if s.seed is None else s.seed
+    case = make_case(s.case, mesh=host, n_points=s.points, noise=s.noise, n_attachments=max(s.attachments, 1),
+                     n_material=max(s.material_points, 1), seed=seed, skin=group, deep="deep")
+    phi = case.phi
+    points = case.points
+    ae, axi, at = case.attachments
+    if tuple(s.scale) != (1.0, 1.0, 1.0):  # another subject: scale about the host's centre after the deformation
+        S = torch.tensor(s.scale, dtype=points.dtype)
+        c = _centre(host).to(points.dtype)
+
+        def scaled(x: Tensor, _phi=phi) -> Tensor:
+            return c.to(x) + (_phi(x) - c.to(x)) * S.to(x)
+
+        phi = scaled
+        points = c + (points - c) * S
+        at = c + (at - c) * S
+    attachments = (ae, axi, at) if s.attachments > 0 else None
+    truth = Truth(phi, case.material, s.case)
+    desc = f"synthetic {s.case} ({s.points} points, noise {s.noise} mm, seed {seed}" + (
+        f", scale {list(s.scale)})" if tuple(s.scale) != (1.0, 1.0, 1.0) else ")")
+    return points, None, attachments, truth, desc
+
+
+def _model_landmarks(cfg: RunConfig, model: _Model) -> dict[str, np.ndarray]:
+    from .io.landmarks import read_model_landmarks
+
+    src = cfg.registration.model_landmarks
+    if src == "model" or (src == "auto" and model.landmarks):
+        if not model.landmarks:
+            raise ConfigError(f"{cfg.where('registration.model_landmarks')}: registration.model_landmarks: model: "
+                              "this model has no landmarks")
+        return model.landmarks
+    if src in ("auto", "markers"):
+        if not model.host.markers:
+            raise ConfigError(
+                f"{cfg.where('registration')}: registration needs model landmarks: the host has no EX markers; set "
+                "registration.model_landmarks to a landmark file, or registration.enabled=false"
+            )
+        return read_model_landmarks("markers", mesh=model.host)
+    return read_model_landmarks(src, mesh=model.host)
+
+
+def _real_scan(cfg: RunConfig, model: _Model):
+    from .io.landmarks import read_landmarks, read_name_map
+    from .io.scans import read_scan
+
+    s, r = cfg.scan, cfg.registration
+    if s.dataset:
+        from . import data
+
+        scan, lms = (data.james() if s.dataset == "james" else data.mean_face(units=s.units))
+        desc = f"dataset {s.dataset}"
+    else:
+        scan, lms = read_scan(s.path, units=s.units), None
+        desc = f"scan {s.path}"
+    if s.landmarks:
+        lms = read_landmarks(s.landmarks, scale=scan.scale)
+    if lms and model.canonical is not None and not r.map:  # iBUG-68 / alias names -> the face model's names
+        lms = model.canonical(lms)
+    transform = None
+    if r.transform:
+        from .registration import Transform
+
+        transform = Transform.from_json(r.transform)
+    elif r.enabled and lms:
+        from .registration import register
+
+        opts = r.options
+        if opts.surface_group is None and cfg.fit.group in model.host.groups:
+            opts = dataclasses.replace(opts, surface_group=cfg.fit.group)
+        transform = register(scan, lms, _model_landmarks(cfg, model), model=model.host,
+                             mapping=read_name_map(r.map) if r.map else None, options=opts)
+        log.info("registered the scan: %r", transform)
+    elif r.enabled:
+        log.info("no scan landmarks and no transform: the scan is taken to be in the model's frame")
+    if transform is not None:
+        scan = transform.apply_scan(scan)
+    pts, nrm = scan.points, (scan.normals if s.normals else None)
+    if s.max_points is not None and len(pts) > s.max_points:
+        keep = np.sort(np.random.default_rng(cfg.seed).choice(len(pts), s.max_points, replace=False))
+        pts, nrm = pts[keep], (None if nrm is None else nrm[keep])
+    points = torch.as_tensor(np.ascontiguousarray(pts), dtype=torch.float64)
+    normals = None if nrm is None else torch.as_tensor(np.ascontiguousarray(nrm), dtype=torch.float64)
+    return points, normals, None, None, desc, transform
+
+
+def _device(cfg: RunConfig) -> torch.device:
+    if cfg.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(cfg.device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"{cfg.where('device')}: device {cfg.device!r}: CUDA is not available here (use cpu or auto)")
+    return dev
+
+
+def prepare(cfg: RunConfig) -> Inputs:
+    """Read and check everything a run needs (no files are written).
+
+    Raises:
+        ConfigError: missing input files (all listed), an unusable model or scan option.
+        FileFormatError, MeshError, OutsideHostError: malformed files, a missing group, muscles outside the host.
+    """
+    from .hostmesh import embed_many
+    from .io.points import read_points
+
+    check_inputs(cfg)
+    device = _device(cfg)
+    dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
+    torch.manual_seed(cfg.seed)
+    model = _load_model(cfg)
+    host = model.host
+    if len(host.batch_shape):
+        raise MeshError("the host must be one mesh, not a batch")
+    if cfg.fit.group not in host.groups:
+        raise ConfigError(f"{cfg.where('fit.group')}: fit.group: the host has no group {cfg.fit.group!r}; groups are "
+                          f"{sorted(host.groups)}")
+    host.faces_of(cfg.fit.group)  # a group without faces fails here
+    for name in cfg.fit.fixed:
+        if name not in host.groups:
+            raise ConfigError(f"{cfg.where('fit.fixed')}: fit.fixed: the host has no group {name!r}; groups are "
+                              f"{sorted(host.groups)}")
+    transform = None
+    if cfg.scan.synthetic is not None:
+        points, normals, attachments, truth, desc = _synthetic(cfg, host)
+    else:
+        points, normals, attachments, truth, desc, transform = _real_scan(cfg, model)
+    unknown = sorted(set(cfg.scan.muscle_data) - set(model.muscles))
+    if unknown:
+        raise ConfigError(f"{cfg.where('scan.muscle_data')}: scan.muscle_data names muscles the model lacks: "
+                          f"{', '.join(unknown)}; muscles are {', '.join(model.muscles) or 'none'}")
+    muscle_data = {}
+    for k, p in cfg.scan.muscle_data.items():
+        pts, _ = read_points(p)
+        muscle_data[k] = transform.apply_points(pts) if transform is not None else pts
+    embedded = embed_many(host, model.muscles, outside=cfg.transfer.outside) if model.muscles else None
+    return Inputs(host, model.muscles, points, normals, attachments, truth, transform, muscle_data, embedded, device,
+                  dtype, desc, model.source)
+
+
+# ------------------------------------------------------------------------------------------------ results
+@dataclass
+class RunResult:
+    """A finished run: where it is, the customized model, its metrics and its history."""
+
+    run_dir: Path
+    config: RunConfig
+    reference: HermiteMesh
+    host: HermiteMesh
+    muscles_reference: dict[str, HermiteMesh]
+    muscles: dict[str, HermiteMesh]
+    metrics: dict
+    history: list[dict]
+    converged: bool
+    resumed_from: int | None = None
+    files: list[Path] = field(default_factory=list)
+
+    @property
+    def rounds(self) -> int:
+        return len(self.history)
+
+    def table(self) -> str:
+        """The Table 1 rows as Markdown."""
+        return table_markdown(self.metrics)
+
+
+def package_versions() -> dict:
+    """Versions of python, torch, numpy, facemorph (with its git commit when run from a checkout) and of the
+    optional packages that are installed (scipy, pyvista, vtk, matplotlib, trimesh, open3d, cmlibs.zinc, ...)."""
+    from importlib import metadata
+
+    from . import __version__
+
+    out: dict[str, Any] = {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "facemorph": __version__,
+        "torch_threads": torch.get_num_threads(),
+    }
+    for dist in ("scipy", "pyvista", "vtk", "matplotlib", "trimesh", "PyYAML", "tqdm", "open3d", "open3d-cpu",
+                 "kornia", "cmlibs.zinc", "scaffoldmaker"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            pass
+    out["zinc"] = out.get("cmlibs.zinc")
+    root = Path(__file__).resolve().parent.parent
+    if (root / ".git").exists():
+        import subprocess
+
+        try:
+            head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+            dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=10)
+            if head.returncode == 0:
+                out["facemorph_git"] = {"commit": head.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return out
+
+
+def _finite(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return _finite(x.item())
+    return x
+
+
+def _json(obj) -> str:
+    return json.dumps(_finite(obj), allow_nan=False, indent=1) + "\n"
+
+
+def _fmt(x, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "—"
+    return f"{x:.{digits}g}"
+
+
+def table_markdown(metrics: Mapping) -> str:
+    """The paper's Table 1 (per structure: initial and customized RMS projection error, absolute volume change;
+    material-point RMS against the truth for synthetic cases) as a Markdown table."""
+    rows = metrics.get("structures", {})
+    truth = any(r.get("material_rms_mm") is not None for r in rows.values())
+    head = ["structure", "initial RMS (mm)", "customized RMS (mm)", "abs. volume change (%)"]
+    if truth:
+        head += ["material RMS initial (mm)", "material RMS (mm)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    for name, r in rows.items():
+        cells = [name, _fmt(r.get("initial_rms_mm")), _fmt(r.get("customized_rms_mm")),
+                 _fmt(r.get("abs_volume_change_percent"), 2)]
+        if truth:
+            cells += [_fmt(r.get("material_rms_initial_mm")), _fmt(r.get("material_rms_mm"))]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------------------------ run dir
+def _timestamped(name: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = Path(_RUNS_ROOT) / f"{name}-{stamp}"
+    p, k = base, 2
+    while p.exists():
+        p, k = Path(f"{base}-{k}"), k + 1
+    return p
+
+
+def _latest_run(name: str) -> Path | None:
+    root = Path(_RUNS_ROOT)
+    if not root.is_dir():
+        return None
+    cands = [p for p in root.glob(f"{name}-*") if (p / "config.resolved.yaml").exists()]
+    return max(cands, key=lambda p: (p.stat().st_mtime, p.name)) if cands else None
+
+
+def _is_run_dir(p: Path) -> bool:
+    return (p / "config.resolved.yaml").exists() or (p / "checkpoint.pt").exists()
+
+
+def _choose_run_dir(cfg: RunConfig, run_dir, resume: bool) -> Path:
+    if run_dir is not None:
+        d = Path(run_dir)
+    elif cfg.output.dir:
+        d = Path(cfg.output.dir)
+    elif resume:
+        d = _latest_run(cfg.name)
+        if d is None:
+            raise ConfigError(f"--resume: no earlier run of {cfg.name!r} under {_RUNS_ROOT}/; give --run-dir")
+    else:
+        return _timestamped(cfg.name)
+    if resume:
+        if not d.is_dir() or not _is_run_dir(d):
+            raise ConfigError(f"--resume: {d} is not a facemorph run directory (no config.resolved.yaml)")
+        return d
+    if d.exists() and (not d.is_dir() or any(d.iterdir())):
+        if not cfg.output.overwrite:
+            raise ConfigError(f"run directory {d} exists: continue it with --resume, replace it with "
+                              "output.overwrite=true, or choose another --run-dir")
+        if not d.is_dir() or not _is_run_dir(d):
+            raise ConfigError(f"output.overwrite: {d} is not a facemorph run directory; refusing to replace it")
+    return d
+
+
+def _fingerprint(cfg: RunConfig) -> dict:
+    """The config's keys that decide the fit (all but :data:`RESUMABLE_KEYS`), flattened."""
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict) and v and k != "muscle_data":
+                out.update(flat(v, key + "."))
+            else:
+                out[key] = v
+        return out
+
+    return {k: v for k, v in flat(config_to_dict(cfg)).items()
+            if not any(k == r or (r.endswith(".") and k.startswith(r)) for r in RESUMABLE_KEYS)}
+
+
+class _Forward(logging.Handler):
+    """Pass records on to the root logger's handlers, from the level that applied before the run."""
+
+    def emit(self, record: logging.LogRecord) -> None:  # pragma: no cover - trivial
+        logging.getLogger().handle(record)
+
+
+class _RunLog:
+    """The run's log file: facemorph's INFO records go to ``run.log`` (buffered until the directory exists);
+    other handlers keep seeing what they saw before (records from the level in force before the run)."""
+
+    def __init__(self) -> None:
+        self.logger = logging.getLogger("facemorph")
+        self.saved = (self.logger.level, self.logger.propagate)
+        eff = self.logger.getEffectiveLevel()
+        self.forward = _Forward(eff)
+        self.memory = logging.handlers.MemoryHandler(100000, flushLevel=logging.CRITICAL + 1)
+        self.memory.setLevel(logging.INFO)
+        self.file: logging.Handler | None = None
+        self.logger.setLevel(min(eff, logging.INFO))
+        self.logger.propagate = False
+        self.logger.addHandler(self.forward)
+        self.logger.addHandler(self.memory)
+
+    def open(self, path: Path) -> None:
+        self.file = logging.FileHandler(path, mode="a", encoding="utf-8")
+        self.file.setLevel(logging.INFO)
+        self.file.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        self.memory.setTarget(self.file)
+        self.memory.flush()
+        self.logger.removeHandler(self.memory)
+        self.memory.close()
+        self.logger.addHandler(self.file)
+
+    def close(self) -> None:
+        for h in (self.forward, self.memory, self.file):
+            if h is not None:
+                self.logger.removeHandler(h)
+                h.close()
+        self.logger.setLevel(self.saved[0])
+        self.logger.propagate = self.saved[1]
+
+
+# ------------------------------------------------------------------------------------------------ the run
+def _checkpoint(path: Path, obj: dict) -> None:
+    from .io.atomic import atomic_write
+
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+
+def _load_checkpoint(path: Path) -> dict:
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unreadable checkpoint is bad input
+        raise ConfigError(f"{path}: not a readable facemorph checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(ck, dict) or ck.get("version") != CHECKPOINT_VERSION:
+        raise ConfigError(f"{path}: not a facemorph checkpoint of version {CHECKPOINT_VERSION}")
+    return ck
+
+
+def _append_jsonl(path: Path, rec: dict) -> None:
+    with open(path, "a", encoding="utf-8") as fh:
+        fh.write(json.dumps(_finite(rec), allow_nan=False) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _rounds(
+    cfg: RunConfig,
+    inp: Inputs,
+    run_dir: Path,
+    params: Tensor,
+    history: list[dict],
+    converged: bool,
+    fingerprint: str,
+    callback: Callable[[dict], None] | None,
+) -> tuple[Tensor, list[dict], bool]:
+    """ICP rounds from ``len(history)`` to ``fit.max_outer``; each one checkpointed before it is reported."""
+    opts: FitOptions = cfg.fit
+    one = dataclasses.replace(opts, max_outer=1)
+    ref = inp.host
+    V0 = float(ref.volume())
+    truth_fn = None
+    if inp.truth is not None:
+        me, mxi = inp.truth.material
+        target = inp.truth.positions(ref, me, mxi)
+        truth_fn = lambda m: inp.truth.rms(ref, m, me, mxi, target)  # noqa: E731
+    while not converged and len(history) < opts.max_outer:
+        k = len(history) + 1
+        recs: list[dict] = []
+        # One ICP round from the checkpointed parameters; the original model stays the reference of the
+        # volume and smoothing terms, so the rounds are exactly fit_surface's own multi-round fit.
+        res = fit_surface(ref, inp.points, one, normals=inp.normals, attachments=inp.attachments, truth=truth_fn,
+                          callback=recs.append, initial=params, device=inp.device, dtype=inp.dtype)
+        params = res.mesh.params.detach().to("cpu", torch.float64).clone()
+        rec = dict(recs[-1])
+        prev, rms = res.metrics["rms_start"], res.metrics["rms_final"]
+        converged = abs(prev - rms) <= opts.tol * max(prev, 1e-12)  # fit_surface's own stopping rule
+        V = float(ref.with_params(params).volume())
+        rec.update({
+            "round": k,
+            "iteration": k,
+            "rms_initial": prev,
+            "material_rms_initial": res.metrics.get("material_rms_initial"),
+            "volume_change_percent_round": rec.get("volume_change_percent"),
+            "volume_change_percent": 100 * (V - V0) / V0,
+            "converged": converged,
+        })
+        history = history + [rec]
+        _checkpoint(run_dir / "checkpoint.pt", {
+            "version": CHECKPOINT_VERSION, "round": k, "params": params, "history": history, "converged": converged,
+            "fingerprint": fingerprint, "points_sha256": inp.digest,
+        })
+        _append_jsonl(run_dir / "metrics.jsonl", rec)
+        log.info("round %d/%d: data RMS %.4g mm (max %.4g), volume %+.5f %%%s", k, opts.max_outer, rec["rms"],
+                 rec["max"], rec["volume_change_percent"], ", converged" if converged else "")
+        if callback is not None:
+            callback(rec)
+    return params, history, converged
+
+
+def _muscle_rows(cfg: RunConfig, inp: Inputs, moved: dict[str, HermiteMesh]) -> dict[str, dict]:
+    from .projection import project_to_faces
+    from .synthetic import sample_surface
+
+    rows = {}
+    s = cfg.scan.synthetic
+    for i, (name, ref) in enumerate(inp.muscles.items()):
+        new = moved[name]
+        V0, V = float(ref.volume()), float(new.volume())
+        disp = _displacement(ref, new, magnitude=True)(*_nodes_xi(ref))
+        row: dict[str, Any] = {
+            "kind": "muscle",
+            "initial_rms_mm": None,
+            "customized_rms_mm": None,
+            "abs_volume_change_percent": abs(100 * (V - V0) / V0),
+            "max_displacement_mm": float(disp.max()),
+            "mean_displacement_mm": float(disp.mean()),
+        }
+        data = None
+        if name in inp.muscle_data:
+            data = torch.as_tensor(inp.muscle_data[name], dtype=torch.float64)
+            row["data"] = f"{len(data)} points from {cfg.scan.muscle_data[name]}"
+        elif inp.truth is not None and s is not None and s.muscle_points > 0:
+            g = torch.Generator().manual_seed((cfg.seed if s.seed is None else s.seed) + 1000 + i)
+            data, _, _ = sample_surface(ref, None, s.muscle_points, inp.truth.phi, generator=g)
+            row["data"] = f"{s.muscle_points} points on the true deformed surface"
+        if data is not None:
+            with torch.no_grad():
+                row["initial_rms_mm"] = float(project_to_faces(ref, data).distance.pow(2).mean().sqrt())
+                row["customized_rms_mm"] = float(project_to_faces(new, data).distance.pow(2).mean().sqrt())
+            row["points"] = int(len(data))
+        if inp.truth is not None:
+            g = torch.Generator().manual_seed(cfg.seed + 2000 + i)
+            n = max(s.material_points if s is not None else 1000, 1)
+            el = torch.randint(0, ref.n_elements, (n,), generator=g)
+            xi = torch.rand(n, ref.dim, dtype=torch.float64, generator=g)
+            row["material_rms_initial_mm"] = inp.truth.rms(ref, ref, el, xi)
+            row["material_rms_mm"] = inp.truth.rms(ref, new, el, xi)
+        rows[name] = row
+    return rows
+
+
+def _nodes_xi(mesh: HermiteMesh) -> tuple[Tensor, Tensor]:
+    """Material points at every element corner (for nodal displacement statistics)."""
+    corners = torch.tensor([[(n >> d) & 1 for d in range(mesh.dim)] for n in range(2**mesh.dim)], dtype=mesh.dtype)
+    el = torch.arange(mesh.n_elements).repeat_interleave(len(corners))
+    return el, corners.repeat(mesh.n_elements, 1)
+
+
+def _metrics(cfg: RunConfig, inp: Inputs, fitted: HermiteMesh, moved: dict, history: list[dict], converged: bool,
+             resumed_from: int | None, t_run: float) -> dict:
+    first, last = history[0], history[-1]
+    host_row: dict[str, Any] = {
+        "kind": "host",
+        "group": cfg.fit.group,
+        "initial_rms_mm": first["rms_initial"],
+        "customized_rms_mm": last["rms"],
+        "abs_volume_change_percent": abs(last["volume_change_percent"]),
+        "volume_change_percent": last["volume_change_percent"],
+        "max_error_mm": last["max"],
+        "points": int(len(inp.points)),
+        "points_used": last["points_used"],
+    }
+    if inp.truth is not None:
+        me, mxi = inp.truth.material
+        host_row["material_rms_initial_mm"] = inp.truth.rms(inp.host, inp.host, me, mxi)
+        host_row["material_rms_mm"] = inp.truth.rms(inp.host, fitted, me, mxi)
+    structures = {"host": host_row, **_muscle_rows(cfg, inp, moved)}
+    return {
+        "name": cfg.name,
+        "config": cfg.source,
+        "model": inp.model_source,
+        "scan": inp.scan_source,
+        "structures": structures,
+        "fit": {
+            "rounds": len(history),
+            "max_rounds": cfg.fit.max_outer,
+            "converged": converged,
+            "rms_initial": first["rms_initial"],
+            "rms_final": last["rms"],
+            "max_final": last["max"],
+            "volume_change_percent": last["volume_change_percent"],
+            "min_jacobian": last["min_jacobian"],
+            "evaluations": int(sum(h["evaluations"] for h in history)),
+            "fit_time_s": float(sum(h["time_s"] for h in history)),
+        },
+        "registration": None if inp.transform is None else {
+            "scale": inp.transform.scale, "angle_deg": inp.transform.angle_deg,
+            "landmark_rms": inp.transform.landmark_rms, "rejected": list(inp.transform.rejected),
+        },
+        "transfer": {"method": cfg.transfer.method, "outside": cfg.transfer.outside},
+        "resumed_from_round": resumed_from,
+        "time_s": t_run,
+    }
+
+
+def _displacement(ref: HermiteMesh, new: HermiteMesh, magnitude: bool = False) -> Callable[[Tensor, Tensor], Tensor]:
+    """``(elements, xi) -> new − ref`` at material points (``(N, 3)``, or ``(N,)`` lengths)."""
+
+    def f(el: Tensor, xi: Tensor) -> Tensor:
+        with torch.no_grad():
+            d = new.evaluate(el, xi) - ref.evaluate(el, xi)
+        return d.norm(dim=-1) if magnitude else d
+
+    return f
+
+
+def _truth_error(truth: Truth, ref: HermiteMesh, new: HermiteMesh) -> Callable[[Tensor, Tensor], Tensor]:
+    """``(elements, xi) -> ‖new − truth‖`` at material points of ``ref`` (mm)."""
+
+    def f(el: Tensor, xi: Tensor) -> Tensor:
+        with torch.no_grad():
+            return (new.evaluate(el, xi) - truth.positions(ref, el, xi)).norm(dim=-1)
+
+    return f
+
+
+def _write_outputs(cfg: RunConfig, inp: Inputs, fitted: HermiteMesh, moved: dict, run_dir: Path) -> list[Path]:
+    from .io.exformat import write_ex
+    from .io.meshes import export
+    from .vis import save_surface, skin_error_values
+
+    field_name = cfg.model.field
+    files = []
+    res = cfg.output.resolution
+    fmts = cfg.output.formats
+    group = cfg.fit.group
+    (run_dir / "reference" / "muscles").mkdir(parents=True, exist_ok=True)
+    write_ex(inp.host, run_dir / "reference" / "host.exf", field=field_name)
+    files.append(run_dir / "reference" / "host.exf")
+    for name, m in inp.muscles.items():
+        write_ex(m, run_dir / "reference" / "muscles" / f"{name}.exf", field=field_name)
+        files.append(run_dir / "reference" / "muscles" / f"{name}.exf")
+
+    def write(ref, new, stem: Path, surface_group, extra=None):
+        out = []
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        data = {"displacement": _displacement(ref, new)}
+        if inp.truth is not None:
+            data["error"] = _truth_error(inp.truth, ref, new)
+        for fmt in fmts:
+            if fmt == "exf":
+                write_ex(new, stem.with_suffix(".exf"), field=field_name)
+                out.append(stem.with_suffix(".exf"))
+            elif fmt == "vtu":
+                out.append(export(new, stem.with_suffix(".vtu"), point_data=data))
+            elif fmt == "vtp":
+                p = stem.parent / (stem.name + (f"_{surface_group}" if surface_group else "") + ".vtp")
+                out.append(save_surface(new, p, group=surface_group, resolution=res, point_data={**data, **(extra or {})}))
+            else:
+                p = stem.parent / (stem.name + (f"_{surface_group}" if surface_group else "") + f".{fmt}")
+                out.append(export(new, p, group=surface_group, resolution=res))
+        return out
+
+    skin_err = skin_error_values(fitted, inp.points, group)
+    files += write(inp.host, fitted, run_dir / "host", group, {"projection_error": skin_err})
+    for name in inp.muscles:
+        files += write(inp.muscles[name], moved[name], run_dir / "muscles" / name, None)
+    return files
+
+
+def _figures(cfg: RunConfig, inp: Inputs, fitted: HermiteMesh, moved: dict, history: list[dict], run_dir: Path) -> list[Path]:
+    from . import vis
+
+    figdir = run_dir / "figures"
+    figdir.mkdir(exist_ok=True)
+    o = cfg.output
+    kw = {"resolution": o.resolution, "window_size": o.window_size}
+    files = [vis.skin_error_figure({"initial": inp.host, "customized": fitted}, inp.points, figdir / "skin_error.png",
+                                   group=cfg.fit.group, resolution=2 * o.resolution, window_size=o.window_size)]
+    if inp.muscles:
+        if inp.truth is not None:
+            label = "error vs truth (mm)"
+            values = {n: _truth_error(inp.truth, inp.muscles[n], moved[n]) for n in inp.muscles}
+        else:
+            label = "displacement (mm)"
+            values = {n: _displacement(inp.muscles[n], moved[n], magnitude=True) for n in inp.muscles}
+        files.append(vis.muscle_figure(fitted, inp.muscles, moved, values, figdir / "muscles.png", label=label,
+                                       group=cfg.fit.group, **kw))
+        for n in inp.muscles:
+            files.append(vis.muscle_figure(fitted, inp.muscles, moved, values, figdir / f"muscle_{n}.png", label=label,
+                                           group=cfg.fit.group, focus=n, **kw))
+    files.append(vis.convergence_figure(history, figdir / "convergence.png"))
+    return files
+
+
+def run(
+    config: RunConfig | str | os.PathLike,
+    overrides: Sequence[str] | Mapping[str, Any] = (),
+    *,
+    run_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    callback: Callable[[dict], None] | None = None,
+) -> RunResult:
+    """Run a configured fit end to end and record it in a run directory (see the module notes).
+
+    Args:
+        config: a :class:`RunConfig` or a YAML config file.
+        overrides: ``key=value`` strings (or a mapping) with dotted keys, applied on top.
+        run_dir: the run directory (default ``output.dir``, else ``runs/<name>-<YYYYmmdd-HHMMSS>``; with
+            ``resume``, the latest ``runs/<name>-*``).
+        resume: continue the run in ``run_dir`` from its last checkpoint.
+        callback: called with each round's record after its checkpoint is written (a progress bar; a test
+            may raise from it to simulate a kill).
+
+    Returns:
+        :class:`RunResult`.
+
+    Raises:
+        ConfigError, FileFormatError, MeshError, FileNotFoundError: bad config or input (before the run
+            directory is made), or a checkpoint that does not match the config on resume.
+        FitError: the fit diverged or inverted an element (the run directory then holds ``FAILED``).
+    """
+    t0 = time.perf_counter()
+    cfg = load_config(config, overrides) if not isinstance(config, RunConfig) else with_overrides(config, overrides)
+    runlog = _RunLog()
+    try:
+        inp = prepare(cfg)
+        d = _choose_run_dir(cfg, run_dir, resume)
+        fingerprint = json.dumps(_finite(_fingerprint(cfg)), sort_keys=True)
+        params, history, converged, resumed_from = inp.host.params.detach().to("cpu", torch.float64).clone(), [], False, None
+        if resume and (d / "checkpoint.pt").exists():
+            ck = _load_checkpoint(d / "checkpoint.pt")
+            old, now = json.loads(ck["fingerprint"]), json.loads(fingerprint)
+            diff = sorted(k for k in set(old) | set(now) if old.get(k) != now.get(k))
+            if diff:
+                shown = "; ".join(f"{k}: {old.get(k)!r} in the run, {now.get(k)!r} now" for k in diff[:6])
+                raise ConfigError(f"--resume {d}: the config differs from the checkpointed run ({shown}); only "
+                                  "fit.max_outer, name and output.* may change")
+            if ck["points_sha256"] != inp.digest:
+                raise ConfigError(f"--resume {d}: the data points differ from the checkpointed run's (scan file changed?)")
+            if ck["round"] > cfg.fit.max_outer:
+                raise ConfigError(f"--resume {d}: the checkpoint is at round {ck['round']}, beyond fit.max_outer="
+                                  f"{cfg.fit.max_outer}")
+            params = ck["params"].to(torch.float64)
+            if params.shape != inp.host.params.shape:
+                raise ConfigError(f"--resume {d}: checkpoint parameters {tuple(params.shape)} do not fit the host "
+                                  f"{tuple(inp.host.params.shape)}")
+            history, converged, resumed_from = list(ck["history"]), bool(ck["converged"]), int(ck["round"])
+        if not resume and d.exists():
+            shutil.rmtree(d)  # only a facemorph run dir with output.overwrite gets here (see _choose_run_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        for stale in ("DONE", "FAILED", "metrics.json", "metrics.md"):
+            (d / stale).unlink(missing_ok=True)
+        runlog.open(d / "run.log")
+        from .io.atomic import atomic_write_text
+
+        log.info("%s run %s in %s (config %s)", "resuming" if resume else "starting", cfg.name, d, cfg.source)
+        if resumed_from is not None:
+            log.info("resuming after round %d%s", resumed_from, " (converged)" if converged else "")
+        atomic_write_text(d / "config.resolved.yaml", dump_config(cfg))
+        atomic_write_text(d / "versions.json", _json(package_versions()))
+        atomic_write_text(d / "metrics.jsonl", "".join(json.dumps(_finite(h), allow_nan=False) + "\n" for h in history))
+        np.save(d / "scan_points.npy", inp.points.numpy())
+        if inp.transform is not None:
+            inp.transform.to_json(d / "transform.json")
+        log.info("model %s: %r; %d muscles %s", inp.model_source, inp.host, len(inp.muscles), list(inp.muscles))
+        log.info("data: %s, %d points", inp.scan_source, len(inp.points))
+        try:
+            params, history, converged = _rounds(cfg, inp, d, params, history, converged, fingerprint, callback)
+        except FitError as exc:
+            atomic_write_text(d / "FAILED", f"{exc}\n")
+            log.error("fit failed: %s", exc)
+            raise
+        except KeyboardInterrupt:
+            log.warning("interrupted after round %d; continue with --resume", _checkpoint_round(d))
+            raise
+        fitted = inp.host.with_params(params)
+        if inp.embedded is None:
+            moved = {}
+        elif cfg.transfer.method == "first_order":
+            moved = inp.embedded.transfer_first_order(fitted)
+        else:
+            moved = inp.embedded.transfer(fitted)
+        moved = {k: v.with_params(v.params.detach()) for k, v in moved.items()}
+        files = _write_outputs(cfg, inp, fitted, moved, d)
+        if cfg.output.figures:
+            files += _figures(cfg, inp, fitted, moved, history, d)
+        metrics = _metrics(cfg, inp, fitted, moved, history, converged, resumed_from, time.perf_counter() - t0)
+        atomic_write_text(d / "metrics.md", table_markdown(metrics))
+        atomic_write_text(d / "metrics.json", _json(metrics))
+        atomic_write_text(d / "DONE", time.strftime("%Y-%m-%dT%H:%M:%S%z") + "\n")
+        log.info("done: %d rounds%s, data RMS %.4g -> %.4g mm, volume %+.5f %%, %.1f s", len(history),
+                 " (converged)" if converged else "", metrics["fit"]["rms_initial"], metrics["fit"]["rms_final"],
+                 metrics["fit"]["volume_change_percent"], metrics["time_s"])
+        files += [d / n for n in ("config.resolved.yaml", "versions.json", "run.log", "metrics.jsonl", "checkpoint.pt",
+                                  "metrics.json", "metrics.md", "DONE")]
+        return RunResult(d, cfg, inp.host, fitted, inp.muscles, moved, metrics, history, converged, resumed_from, files)
+    finally:
+        runlog.close()
+
+
+def _checkpoint_round(d: Path) -> int:
+    try:
+        return int(_load_checkpoint(d / "checkpoint.pt")["round"]) if (d / "checkpoint.pt").exists() else 0
+    except FacemorphError:
+        return 0
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def cli_fit(args) -> int:
+    """``facemorph fit CONFIG [key=value ...] [--resume] [--run-dir DIR] [-q | -v]`` (see :mod:`facemorph.cli`)."""
+    from tqdm import tqdm
+
+    cfg = load_config(args.config, list(args.overrides or ()))
+    quiet = bool(getattr(args, "quiet", False))
+    bar = None if quiet else tqdm(total=cfg.fit.max_outer, desc="fit", unit="round", file=sys.stderr, leave=False,
+                                  disable=None, dynamic_ncols=True)
+
+    def progress(rec: dict) -> None:
+        if bar is not None:
+            bar.n = rec["round"]
+            bar.set_postfix(rms=f"{rec['rms']:.4g}", dV=f"{rec['volume_change_percent']:+.3g}%", refresh=False)
+            bar.refresh()
+
+    try:
+        result = run(cfg, run_dir=args.run_dir, resume=bool(args.resume), callback=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    if quiet:
+        print(result.run_dir)
+        return 0
+    f = result.metrics["fit"]
+    print(f"{result.run_dir}: {f['rounds']} round(s){' (converged)' if f['converged'] else ''}"
+          + (f", resumed after round {result.resumed_from}" if result.resumed_from is not None else "")
+          + f", data RMS {f['rms_initial']:.4g} -> {f['rms_final']:.4g} mm, volume change "
+          f"{f['volume_change_percent']:+.2g} %, {result.metrics['time_s']:.1f} s")
+    print(result.table(), end="")
+    return 0
