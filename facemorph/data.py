@@ -31,6 +31,7 @@ import sys
 import tarfile
 import tempfile
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -148,3 +149,102 @@ def mean_face(units: str | None = "auto") -> tuple[Scan, dict[str, np.ndarray]]:
     scan = read_scan(menpo3d_file("template.ply"), units=units)
     lms = read_landmarks(menpo3d_file("template.ljson"), scale=scan.scale)
     return scan, lms
+
+
+# ---------------------------------------------------------------------------------------------- fsaverage
+
+#: The ``mne`` release whose wheel the fsaverage head is read from (its ``mne/data/fsaverage`` files).
+MNE_VERSION = "1.13.2"
+
+
+class FsaverageHead(NamedTuple):
+    """MNE's fsaverage scalp: vertices ``(V, 3)`` in mm (MRI surface RAS: x right, y anterior, z superior),
+    triangles ``(T, 3)``, and fiducials ``{"lpa", "nasion", "rpa"}`` in mm (empty when the wheel has none)."""
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    fiducials: dict
+
+
+def mne_wheel(version: str = MNE_VERSION) -> Path:
+    """The ``mne-<version>`` wheel, downloaded from PyPI into the cache once (never installed).
+
+    Raises:
+        FacemorphError: pip failed (no network, no such version); the message carries pip's last lines.
+    """
+    found = sorted(cache_dir().glob(f"mne-{version}-*.whl"))
+    if found:
+        return found[0]
+    with tempfile.TemporaryDirectory(dir=cache_dir(), prefix=".download-") as tmp:
+        cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:", "--disable-pip-version-check",
+               f"mne=={version}", "-d", tmp]
+        log.info("fetching %s", " ".join(cmd[3:]))
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        got = sorted(Path(tmp).glob(f"mne-{version}-*.whl"))
+        if proc.returncode != 0 or not got:
+            tail = " | ".join((proc.stderr or proc.stdout).strip().splitlines()[-3:])
+            raise FacemorphError(f"could not download the mne=={version} wheel from PyPI (pip exit {proc.returncode}): {tail}")
+        target = cache_dir() / got[0].name
+        os.replace(got[0], target)  # atomic: concurrent callers see a whole wheel or none
+    return target
+
+
+def mne_file(name: str, version: str = MNE_VERSION) -> Path | None:
+    """``mne/data/fsaverage/<name>`` extracted from the wheel into the cache (once); None if the wheel lacks it."""
+    import zipfile
+
+    out_dir = cache_dir() / f"mne-{version}-fsaverage"
+    out = out_dir / name
+    if out.exists():
+        return out
+    whl = mne_wheel(version)
+    member = f"mne/data/fsaverage/{name}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(whl) as zf:
+        try:
+            src = zf.open(member)
+        except KeyError:
+            return None
+        fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.")
+        with src, os.fdopen(fd, "wb") as fh:
+            shutil.copyfileobj(src, fh)
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, out)
+    return out
+
+
+def fsaverage_head(version: str = MNE_VERSION) -> FsaverageHead:
+    """MNE's fsaverage head surface ``fsaverage-head.fif`` (2,033 vertices) and the fiducials of
+    ``fsaverage-fiducials.fif`` beside it, in mm, read with ``mne`` (``pip install 'facemorph[model]'``).
+
+    Raises:
+        MissingDependencyError: ``mne`` is not installed. FacemorphError: the download or the file failed.
+    """
+    from .errors import require
+
+    mne = require("mne", "model", "reading MNE's fsaverage head (FIF files)")
+    head = mne_file("fsaverage-head.fif", version)
+    if head is None:
+        raise FacemorphError(f"the mne=={version} wheel has no mne/data/fsaverage/fsaverage-head.fif")
+    surfs = mne.read_bem_surfaces(str(head), verbose=False)
+    if not surfs:
+        raise FacemorphError(f"{head}: no surface")
+    s = surfs[0]
+    verts = np.asarray(s["rr"], dtype=np.float64) * 1000.0  # metres -> mm
+    tris = np.asarray(s["tris"], dtype=np.int64)
+    fid: dict[str, np.ndarray] = {}
+    fpath = mne_file("fsaverage-fiducials.fif", version)
+    if fpath is not None:
+        pts, frame = mne.io.read_fiducials(str(fpath), verbose=False)
+        if int(frame) != int(s["coord_frame"]):
+            log.warning("fsaverage fiducials are in coordinate frame %s, the head in %s; fiducials left out", frame, s["coord_frame"])
+        else:
+            names = {1: "lpa", 2: "nasion", 3: "rpa"}  # FIFFV_POINT_LPA / NASION / RPA
+            for p in pts:
+                k = names.get(int(p["ident"]))
+                if k is not None:
+                    fid[k] = np.asarray(p["r"], dtype=np.float64) * 1000.0
+    return FsaverageHead(verts, tris, fid)
+
+
+__all__ += ["MNE_VERSION", "FsaverageHead", "mne_wheel", "mne_file", "fsaverage_head"]
