@@ -1,6 +1,6 @@
 # A real scan: menpo3d's textured face scan james.obj with its 68 landmarks (fetched from PyPI once by
-# facemorph.data.james()), registered to the face model on its landmarks (similarity) and refined by ICP,
-# then fitted. The face model is facemorph.template's fsaverage head with embedded muscles; until that
+# facemorph.data.james()), registered to the face model on its landmarks (similarity),
+# then fitted (no ICP: it worsened the landmark fit for this pair). The face model is facemorph.template's fsaverage head with embedded muscles; until that
 # module is installed this config stops with exit code 2 and says so, before making a run directory.
 # With your own model and scan instead:
 #   facemorph fit configs/real_scan.yaml model.builtin=null model.host=host.exf model.muscles=muscles/ \
@@ -17,12 +17,9 @@ registration:
   model_landmarks: auto    # the face model's landmarks (else the host's EX markers)
   scale: true              # similarity: the scan is another person
   strict_names: false      # the scan has more landmarks than the model (68 vs a dozen): use the shared ones
-  icp: true
-  icp_max_distance: 5.0
+  icp: false               # measured: ICP on the skin worsened the landmark RMS (4.6 -> 5.4 mm) for this pair
 fit:
-  cutoff: 10.0             # mm: scan points farther from the skin (hair, neck, ears) are ignored
-  robust: huber
-  robust_scale: 1.0
-  max_outer: 15
+  exclude_boundary: true   # points whose closest point is on the skin group's edge (hair, neck, ears) are ignored
+  max_outer: 8             # later rounds gain about 1 % each
 transfer:
-  outside: nearest         # a real model's muscles may touch the host's boundary
+  outside: error           # every fsaverage muscle embeds inside the host
