@@ -63,6 +63,12 @@ def _check(name: str, tp: Any, value: Any) -> Any:
             raise ConfigError(f"{name} must have {len(args)} entries, got {len(value)}")
         return tuple(_check(name, a, v) for a, v in zip(args, value))
     if tp is float:
+        if isinstance(value, str):
+            # YAML 1.1 (PyYAML) reads "1e-5" (no dot) as a string: accept what Python reads as a number.
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{name} must be a number, got {value!r}")
         return float(value)

@@ -105,3 +105,14 @@ def test_embed_command_transfers_meshes_points_and_surfaces(tmp_path):
     write_points(np.array([[100.0, 0, 0]]), tmp_path / "far.csv")
     assert main(["embed", "--host-ref", str(tmp_path / "ref.exf"), "--host-deformed", str(tmp_path / "def.exf"),
                  str(tmp_path / "far.csv"), "-o", str(out)]) == 2
+
+
+def test_overrides_are_typed():
+    from facemorph.config import ConfigError, apply_overrides, parse_overrides
+    from facemorph.fit import FitOptions
+
+    o = apply_overrides(FitOptions(), parse_overrides(["volume_local=1e-5", "alpha=[0.1, 0.2]", "cutoff=null", "fixed=[deep]"]))
+    assert o.volume_local == 1e-5 and o.alpha == (0.1, 0.2) and o.cutoff is None and o.fixed == ("deep",)
+    for bad in (["alpha=[1]"], ["max_outer=1.5"], ["exclude_boundary=3"], ["volume_local=abc"], ["nokey"]):
+        with pytest.raises(ConfigError):
+            apply_overrides(FitOptions(), parse_overrides(bad))
