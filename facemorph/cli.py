@@ -25,6 +25,7 @@ from typing import Sequence
 
 from . import __version__
 from .errors import FacemorphError, FileFormatError
+from .io.atomic import json_safe
 
 __all__ = ["main", "build_parser"]
 
@@ -34,17 +35,6 @@ log = logging.getLogger("facemorph")
 _USER_ERRORS = (FacemorphError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
 
 _EX_OUT = (".exf", ".ex")
-
-
-def _finite(x):
-    """JSON has no NaN/Infinity: map them to null (recursively)."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    return x
 
 
 def _read(path: str, field: str):
@@ -107,7 +97,7 @@ def _cmd_info(args) -> int:
     d = mesh.describe()
     if args.json:
         out = {"file": str(args.mesh), "field": args.field, **d}
-        print(json.dumps(_finite(out), indent=None, sort_keys=False, allow_nan=False))
+        print(json.dumps(json_safe(out), indent=None, sort_keys=False, allow_nan=False))
     else:
         print(format_info(d, args.mesh, args.field))
     return 0
@@ -211,7 +201,7 @@ def _cmd_fit_surface(args) -> int:
     out = _write(result.mesh, args.output, args.field)
     m = result.metrics
     if args.json:
-        print(json.dumps(_finite({"output": str(out), **m}), allow_nan=False))
+        print(json.dumps(json_safe({"output": str(out), **m}), allow_nan=False))
     else:
         print(
             f"wrote {out}: data RMS {m['rms_initial']:.4g} -> {m['rms_final']:.4g} mm (max {m['max_final']:.4g}), "

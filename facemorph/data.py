@@ -78,26 +78,38 @@ def cache_dir() -> Path:
     return d
 
 
+def _pip_download(requirement: str, pattern: str, options: list[str], what: str) -> Path:
+    """Download ``requirement`` with this interpreter's pip into the cache (once) and return the file that
+    matches ``pattern``; the move into the cache is atomic, so concurrent callers see a whole file or none.
+
+    Raises:
+        FacemorphError: pip failed (no network, no such version); the message carries pip's last lines.
+    """
+    found = sorted(cache_dir().glob(pattern))
+    if found:
+        return found[0]
+    with tempfile.TemporaryDirectory(dir=cache_dir(), prefix=".download-") as tmp:
+        cmd = [sys.executable, "-m", "pip", "download", "--no-deps", *options, "--disable-pip-version-check",
+               requirement, "-d", tmp]
+        log.info("fetching %s", " ".join(cmd[3:]))
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        got = sorted(Path(tmp).glob(pattern))
+        if proc.returncode != 0 or not got:
+            tail = " | ".join((proc.stderr or proc.stdout).strip().splitlines()[-3:])
+            raise FacemorphError(f"could not download {what} from PyPI (pip exit {proc.returncode}): {tail}")
+        target = cache_dir() / got[0].name
+        os.replace(got[0], target)
+    return target
+
+
 def menpo3d_archive(version: str = MENPO3D_VERSION) -> Path:
     """The ``menpo3d-<version>.tar.gz`` source archive, downloaded from PyPI into the cache once.
 
     Raises:
         FacemorphError: pip failed (no network, no such version); the message carries pip's last lines.
     """
-    target = cache_dir() / f"menpo3d-{version}.tar.gz"
-    if target.exists():
-        return target
-    with tempfile.TemporaryDirectory(dir=cache_dir(), prefix=".download-") as tmp:
-        cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--no-build-isolation", "--disable-pip-version-check",
-               f"menpo3d=={version}", "-d", tmp]
-        log.info("fetching %s", " ".join(cmd[3:]))
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-        found = sorted(Path(tmp).glob(f"menpo3d-{version}.tar.gz"))
-        if proc.returncode != 0 or not found:
-            tail = " | ".join((proc.stderr or proc.stdout).strip().splitlines()[-3:])
-            raise FacemorphError(f"could not download menpo3d=={version} from PyPI (pip exit {proc.returncode}): {tail}")
-        os.replace(found[0], target)  # atomic: concurrent callers see a whole archive or none
-    return target
+    return _pip_download(f"menpo3d=={version}", f"menpo3d-{version}.tar.gz", ["--no-build-isolation"],
+                         f"menpo3d=={version}")
 
 
 def menpo3d_file(name: str, version: str = MENPO3D_VERSION) -> Path:
@@ -172,21 +184,7 @@ def mne_wheel(version: str = MNE_VERSION) -> Path:
     Raises:
         FacemorphError: pip failed (no network, no such version); the message carries pip's last lines.
     """
-    found = sorted(cache_dir().glob(f"mne-{version}-*.whl"))
-    if found:
-        return found[0]
-    with tempfile.TemporaryDirectory(dir=cache_dir(), prefix=".download-") as tmp:
-        cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:", "--disable-pip-version-check",
-               f"mne=={version}", "-d", tmp]
-        log.info("fetching %s", " ".join(cmd[3:]))
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-        got = sorted(Path(tmp).glob(f"mne-{version}-*.whl"))
-        if proc.returncode != 0 or not got:
-            tail = " | ".join((proc.stderr or proc.stdout).strip().splitlines()[-3:])
-            raise FacemorphError(f"could not download the mne=={version} wheel from PyPI (pip exit {proc.returncode}): {tail}")
-        target = cache_dir() / got[0].name
-        os.replace(got[0], target)  # atomic: concurrent callers see a whole wheel or none
-    return target
+    return _pip_download(f"mne=={version}", f"mne-{version}-*.whl", ["--only-binary=:all:"], f"the mne=={version} wheel")
 
 
 def mne_file(name: str, version: str = MNE_VERSION) -> Path | None:

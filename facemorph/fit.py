@@ -332,10 +332,14 @@ def fit_surface(
             out["attachment"] = attach(ref, u)
         return out
 
-    with torch.no_grad():
-        proj0 = project_to_faces(ref, pts, faces=faces, resolution=opts.resolution)
-    w0 = _weights(proj0, opts, base_w, nrm)
-    m0 = projection_metrics(proj0, w0)
+    def measure(mesh_now: HermiteMesh):
+        """Project the data onto the fitting faces (fixed for the next inner solve), weigh, summarise."""
+        with torch.no_grad():
+            p = project_to_faces(mesh_now, pts, faces=faces, resolution=opts.resolution)
+        wt = _weights(p, opts, base_w, nrm)
+        return p, wt, projection_metrics(p, wt)
+
+    proj0, w0, m0 = measure(ref)
     if m0["points_used"] == 0:
         raise MeshError("no data point is usable (all beyond the group's boundary, the cut-off or the normal test)")
     log.info("initial data RMS %.4g mm over %d points", m0["rms"], m0["points_used"])
@@ -346,10 +350,7 @@ def fit_surface(
     proj, w, mcur = proj0, w0, m0
     if initial is not None:
         cur = ref.with_params(u_start)
-        with torch.no_grad():
-            proj = project_to_faces(cur, pts, faces=faces, resolution=opts.resolution)
-        w = _weights(proj, opts, base_w, nrm)
-        mcur = projection_metrics(proj, w)
+        proj, w, mcur = measure(cur)
         if mcur["points_used"] == 0:
             raise MeshError("no data point is usable from the initial parameters")
     m_start = mcur
@@ -406,9 +407,7 @@ def fit_surface(
                     rep.element_ids.tolist(),
                     cur,
                 )
-            proj = project_to_faces(cur, pts, faces=faces, resolution=opts.resolution)
-            w = _weights(proj, opts, base_w, nrm)
-            mcur = projection_metrics(proj, w)
+            proj, w, mcur = measure(cur)
             V = float(cur.volume())
             rec = {
                 "iteration": outer + 1,

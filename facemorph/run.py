@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib
 import json
 import logging
 import logging.handlers
@@ -62,6 +63,7 @@ from torch import Tensor
 from .config import ConfigError
 from .errors import FacemorphError, MeshError
 from .fit import FitError, FitOptions, fit_surface
+from .io.atomic import json_safe
 from .mesh import HermiteMesh
 from .runconfig import (
     RESUMABLE_KEYS,
@@ -129,12 +131,13 @@ def _face_model_landmarks(model) -> dict[str, np.ndarray] | None:
 
 
 def _template(what: str):
+    # importlib (not `from . import template`) so that the import system is asked every time: a package
+    # attribute left by an earlier import would otherwise hide a module that is unavailable.
     try:
-        from . import template  # noqa: F401  (written separately; may not be installed yet)
+        return importlib.import_module(f"{__package__}.template")
     except ImportError as exc:
         raise ConfigError(f"{what} needs facemorph.template (the face model built from fsaverage), which is not "
                           f"available in this installation ({exc})") from None
-    return template
 
 
 def _load_model(cfg: RunConfig) -> _Model:
@@ -427,20 +430,8 @@ def package_versions() -> dict:
     return out
 
 
-def _finite(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, (np.floating, np.integer)):
-        return _finite(x.item())
-    return x
-
-
 def _json(obj) -> str:
-    return json.dumps(_finite(obj), allow_nan=False, indent=1) + "\n"
+    return json.dumps(json_safe(obj), allow_nan=False, indent=1) + "\n"
 
 
 def _fmt(x, digits: int = 3) -> str:
@@ -592,7 +583,7 @@ def _load_checkpoint(path: Path) -> dict:
 
 def _append_jsonl(path: Path, rec: dict) -> None:
     with open(path, "a", encoding="utf-8") as fh:
-        fh.write(json.dumps(_finite(rec), allow_nan=False) + "\n")
+        fh.write(json.dumps(json_safe(rec), allow_nan=False) + "\n")
         fh.flush()
         os.fsync(fh.fileno())
 
@@ -870,7 +861,7 @@ def run(
     try:
         inp = prepare(cfg)
         d = _choose_run_dir(cfg, run_dir, resume)
-        fingerprint = json.dumps(_finite(_fingerprint(cfg)), sort_keys=True)
+        fingerprint = json.dumps(json_safe(_fingerprint(cfg)), sort_keys=True)
         params, history, converged, resumed_from = inp.host.params.detach().to("cpu", torch.float64).clone(), [], False, None
         if resume and (d / "checkpoint.pt").exists():
             ck = _load_checkpoint(d / "checkpoint.pt")
@@ -903,7 +894,7 @@ def run(
             log.info("resuming after round %d%s", resumed_from, " (converged)" if converged else "")
         atomic_write_text(d / "config.resolved.yaml", dump_config(cfg))
         atomic_write_text(d / "versions.json", _json(package_versions()))
-        atomic_write_text(d / "metrics.jsonl", "".join(json.dumps(_finite(h), allow_nan=False) + "\n" for h in history))
+        atomic_write_text(d / "metrics.jsonl", "".join(json.dumps(json_safe(h), allow_nan=False) + "\n" for h in history))
         np.save(d / "scan_points.npy", inp.points.numpy())
         if inp.transform is not None:
             inp.transform.to_json(d / "transform.json")

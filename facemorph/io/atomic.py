@@ -3,12 +3,13 @@ never sees a half-written file."""
 
 from __future__ import annotations
 
+import math
 import os
 import secrets
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["atomic_write", "atomic_write_text"]
+__all__ = ["atomic_write", "atomic_write_text", "json_safe"]
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
@@ -37,3 +38,17 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
             fh.write(text)
 
     return atomic_write(path, write)
+
+
+def json_safe(x):
+    """A copy of ``x`` that strict JSON can hold: NaN/±inf become null, numpy scalars Python numbers."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    item = getattr(x, "item", None)  # numpy / torch scalars
+    if callable(item) and getattr(x, "ndim", None) == 0:
+        return json_safe(item())
+    return x
