@@ -303,6 +303,9 @@ def _real_scan(cfg: RunConfig, model: _Model):
         log.info("registered the scan: %r", transform)
     elif r.enabled:
         log.info("no scan landmarks and no transform: the scan is taken to be in the model's frame")
+    attachments = None
+    if r.attach and lms:
+        attachments = _landmark_attachments(cfg, model, lms, transform)
     if transform is not None:
         scan = transform.apply_scan(scan)
     pts, nrm = scan.points, (scan.normals if s.normals else None)
@@ -311,7 +314,29 @@ def _real_scan(cfg: RunConfig, model: _Model):
         pts, nrm = pts[keep], (None if nrm is None else nrm[keep])
     points = torch.as_tensor(np.ascontiguousarray(pts), dtype=torch.float64)
     normals = None if nrm is None else torch.as_tensor(np.ascontiguousarray(nrm), dtype=torch.float64)
-    return points, normals, None, None, desc, transform
+    return points, normals, attachments, None, desc, transform
+
+
+def _landmark_attachments(cfg: RunConfig, model: _Model, scan_lms: dict, transform) -> tuple[Tensor, Tensor, Tensor]:
+    """Attachment points for ``registration.attach``: each landmark the model and the scan share becomes the
+    skin material point closest to the model's landmark, pulled to the scan's landmark in the model frame."""
+    from .io.landmarks import read_name_map
+    from .projection import project_to_faces
+
+    mapping = read_name_map(cfg.registration.map) if cfg.registration.map else {}
+    scan_by_model = {mapping.get(k, k): np.asarray(v, dtype=np.float64) for k, v in scan_lms.items()}
+    model_lms = _model_landmarks(cfg, model)
+    names = [n for n in model_lms if n in scan_by_model and np.isfinite(scan_by_model[n]).all()]
+    if not names:
+        raise ConfigError(f"{cfg.where('registration.attach')}: registration.attach: the scan and the model share no "
+                          f"landmark name (model: {sorted(model_lms)[:8]}..., scan: {sorted(scan_by_model)[:8]}...)")
+    at = np.stack([scan_by_model[n] for n in names])
+    if transform is not None:
+        at = np.asarray(transform.apply(at), dtype=np.float64)
+    mp = torch.as_tensor(np.stack([model_lms[n] for n in names]), dtype=torch.float64)
+    proj = project_to_faces(model.host, mp, group=cfg.fit.group)
+    log.info("attaching %d landmarks: %s", len(names), ", ".join(names))
+    return proj.elements, proj.xi, torch.as_tensor(at, dtype=torch.float64)
 
 
 def _device(cfg: RunConfig) -> torch.device:

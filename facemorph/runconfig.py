@@ -168,6 +168,7 @@ class RegistrationConfig:
     model_landmarks: str = "auto"
     transform: str | None = None
     map: str | None = None
+    attach: bool = False  # also pull the model's landmarks (as skin material points) to the registered scan's
     options: RegistrationOptions = RegistrationOptions()
 
 

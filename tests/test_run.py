@@ -301,3 +301,28 @@ def test_synthetic_scale_makes_another_subject():
     torch.testing.assert_close(b.attachments[2], c + (a.attachments[2] - c) * S)
     X = a.host.evaluate(*a.truth.material)
     torch.testing.assert_close(b.truth.phi(X), c + (a.truth.phi(X) - c) * S)
+
+
+def test_registration_attach_pulls_model_landmarks_to_the_scan():
+    """registration.attach: shared landmarks become skin material points pulled to the (registered) scan's."""
+    from facemorph.builders import shell_mesh
+    from facemorph.registration import Transform
+    from facemorph.run import _landmark_attachments, _Model
+    from facemorph.runconfig import config_from_dict
+
+    host = shell_mesh((4, 3, 1))
+    t = host.tessellate("skin", 2)
+    pick = [0, 7, 20]
+    model_lms = {f"lm{i}": t.vertices[i].detach().numpy() for i in pick}
+    model = _Model(host, {}, model_lms, "test")
+    cfg = config_from_dict({"model": {"builtin": "shell"}, "scan": {"synthetic": {"case": "sag"}},
+                            "registration": {"attach": True, "model_landmarks": "model"}})
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    scan_lms = {**{k: v - T[:3, 3] for k, v in model_lms.items()}, "other": np.zeros(3)}
+    el, xi, targets = _landmark_attachments(cfg, model, scan_lms, Transform(torch.as_tensor(T)))
+    assert len(el) == 3
+    torch.testing.assert_close(host.evaluate(el, xi), torch.as_tensor(np.stack(list(model_lms.values()))), atol=1e-8, rtol=0)
+    torch.testing.assert_close(targets, torch.as_tensor(np.stack(list(model_lms.values()))), atol=1e-12, rtol=0)
+    with pytest.raises(ConfigError, match="share no landmark"):
+        _landmark_attachments(cfg, model, {"zz": np.zeros(3)}, None)
