@@ -7,7 +7,10 @@ that asks for them, ``rng`` / ``torch_rng`` are seeded generators.
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -77,3 +80,15 @@ def tol(request) -> dict:
     """Tolerances for the test's ``dtype`` (float64 when the test has none)."""
     dtype = request.node.callspec.params.get("dtype", torch.float64) if hasattr(request.node, "callspec") else torch.float64
     return tolerance(dtype)
+
+
+BENCH_DIR = Path(__file__).resolve().parents[1] / "bench"
+
+
+def load_bench(name: str):
+    """Import ``bench/<name>.py`` as a module (bench scripts are not a package), registered in sys.modules."""
+    spec = importlib.util.spec_from_file_location(name, BENCH_DIR / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod

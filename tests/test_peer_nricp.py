@@ -9,17 +9,13 @@ Fetches menpo3d from PyPI once (cached): marked ``network``.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_bench
 
 pytest.importorskip("trimesh")
 pytest.importorskip("scipy")
-
-_BENCH = Path(__file__).resolve().parents[1] / "bench" / "peer_nricp.py"
 
 #: A short nricp schedule (ws, wl, wn, max_iter): trimesh's default steps, 3 iterations each.
 SHORT_STEPS = [[0.01, 10, 0.5, 3], [0.02, 5, 0.5, 3], [0.03, 2.5, 0.5, 3], [0.01, 0, 0.0, 3]]
@@ -27,11 +23,7 @@ SHORT_STEPS = [[0.01, 10, 0.5, 3], [0.02, 5, 0.5, 3], [0.03, 2.5, 0.5, 3], [0.01
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("peer_nricp", _BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("peer_nricp")
 
 
 @pytest.fixture(scope="module")

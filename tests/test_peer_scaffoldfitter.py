@@ -8,25 +8,17 @@ machine is shared. Skipped without cmlibs-zinc, scaffoldmaker and scaffoldfitter
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
+from conftest import load_bench
 
 for _mod in ("cmlibs.zinc", "scaffoldmaker", "scaffoldfitter"):
     pytest.importorskip(_mod)
 
-_BENCH = Path(__file__).resolve().parents[1] / "bench" / "peer_scaffoldfitter.py"
-
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("peer_scaffoldfitter", _BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("peer_scaffoldfitter")
 
 
 def test_truth_distance_is_exact_on_the_surface(bench, rng):
