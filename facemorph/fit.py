@@ -37,6 +37,7 @@ from .objective import (
 __all__ = ["FitOptions", "FitResult", "FitError", "fit_surface", "projection_metrics", "free_rows"]
 
 log = logging.getLogger(__name__)
+_TRACE = []
 
 
 class FitError(FacemorphError, RuntimeError):
@@ -70,6 +71,7 @@ class FitOptions:
     max_outer: int = 15
     max_inner: int = 100  # L-BFGS iterations per ICP round
     tol: float = 1e-4  # stop when the data RMS changes by less than this fraction between ICP rounds
+    inner_tol: float = 1e-10  # stop an inner solve when its predicted remaining decrease is below this × F
     cutoff: float | None = None  # mm: points farther than this from the surface are ignored
     normal_angle: float | None = 60.0  # degrees: max angle between data normal and surface normal
     robust: str = "none"  # none | huber | cauchy | tukey (IRLS in the outer loop)
@@ -79,13 +81,17 @@ class FitOptions:
     history_size: int = 20
     divergence_factor: float = 1e3  # objective above this × its initial value means divergence
     check_samples: int = 6  # per-direction samples for the inverted-element check
+    preconditioner: str = "auto"  # full | node | auto (full up to full_limit free unknowns): see fit_surface
+    full_limit: int = 3000  # most free scalar unknowns (3 per free parameter row) for the full preconditioner
 
     def __post_init__(self) -> None:
-        for name in ("volume_global", "volume_local", "volume_smoothing", "attachment_weight", "robust_scale"):
+        for name in ("volume_global", "volume_local", "volume_smoothing", "attachment_weight", "robust_scale", "inner_tol"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.max_outer < 1 or self.max_inner < 1:
             raise ValueError("max_outer and max_inner must be >= 1")
+        if self.preconditioner not in ("auto", "full", "node"):
+            raise ValueError(f"preconditioner must be auto, full or node, got {self.preconditioner!r}")
 
 
 @dataclass
@@ -168,6 +174,82 @@ def _volume_gauss_newton(ref: HermiteMesh, u0: Tensor, J0: Tensor, gw: Tensor, V
         gvec = (gw[None, :, None, None] * dJ).sum(1) / V0  # (E, L, 3)
         H = H + k_global * torch.einsum("elc,emc->elm", gvec, gvec) / 3
     return 2 * H
+
+
+def _volume_gauss_newton_full(ref: HermiteMesh, u: Tensor, J0: Tensor, gw: Tensor, V0: Tensor, k_local: float) -> Tensor:
+    """Element blocks ``(E, L·3, L·3)`` of the local volume term's Gauss–Newton Hessian at ``u``, coordinates
+    coupled (the incompressible motions, e.g. stretch in x with contraction in y, live in that coupling)."""
+    dB, _ = ref._gauss_first(5)
+    Jm = gauss_dx_dxi(dB, ref.element_dofs(u))  # (E, G, 3, 3)
+    cof = torch.linalg.det(Jm)[..., None, None] * torch.linalg.inv(Jm).transpose(-1, -2)
+    dJ = torch.einsum("egci,gil->eglc", cof, dB).flatten(-2)  # (E, G, L·3)
+    c_loc = 2 * k_local * gw / (J0 * V0)  # (E, G)
+    return (dJ * c_loc[..., None]).transpose(1, 2) @ dJ
+
+
+def _global_volume_gradient(ref: HermiteMesh, u: Tensor, gw: Tensor, V0: Tensor) -> Tensor:
+    """∂V/∂u / V₀ ``(P, 3)``: the global term's Gauss–Newton Hessian is 2 k g gᵀ."""
+    uu = u.detach().clone().requires_grad_(True)
+    V = ref.volume(5, params=uu)
+    (g,) = torch.autograd.grad(V, uu)
+    return g / V0
+
+
+def _full_plan(ref: HermiteMesh, free: Tensor) -> dict[str, Tensor]:
+    """Where each entry of the element blocks ``(E, L·3, L·3)`` lands in the dense Hessian of the free
+    unknowns (3 per free parameter row, row-major like ``u[free]``): fixed by the mesh, built once per fit."""
+    E, L, J = ref.dof_index.shape
+    dev = ref.device
+    pos = torch.full((3 * ref.n_params,), -1, dtype=torch.long, device=dev)
+    ff = (3 * free[:, None] + torch.arange(3, device=dev)).reshape(-1)
+    pos[ff] = torch.arange(len(ff), device=dev)
+    rows = (3 * ref.dof_index[:, :, :, None] + torch.arange(3, device=dev)).permute(0, 1, 3, 2).reshape(E, 3 * L, J)
+    coef = ref.dof_coef[:, :, None, :].expand(E, L, 3, J).reshape(E, 3 * L, J)
+    n = len(ff)
+    src, dst, val = [], [], []
+    flat = torch.arange(E * 9 * L * L, device=dev).reshape(E, 3 * L, 3 * L)
+    for j in range(J):
+        for k in range(J):
+            c = coef[:, :, j, None] * coef[:, None, :, k]
+            pr, pc = pos[rows[:, :, j]][:, :, None], pos[rows[:, :, k]][:, None, :]
+            keep = (c != 0) & (pr >= 0) & (pc >= 0)
+            src.append(flat[keep])
+            dst.append((pr * n + pc).expand_as(keep)[keep])
+            val.append(c[keep])
+    return {"src": torch.cat(src), "dst": torch.cat(dst), "coef": torch.cat(val), "n": torch.tensor(n), "ff": ff}
+
+
+def _full_preconditioner(
+    ref: HermiteMesh, plan: dict[str, Tensor], Hq: Tensor, Hv: Tensor | None, gvol: Tensor | None
+) -> dict[str, Tensor] | None:
+    """Dense Cholesky factor of the Hessian approximation over every free scalar unknown (3 per free row).
+
+    ``Hq`` ``(E, L, L)`` are the quadratic terms' Hessian blocks (the same for each coordinate), ``Hv``
+    ``(E, L·3, L·3)`` the volume term's Gauss–Newton blocks, ``gvol`` ``(P, 3)`` the scaled global volume
+    gradient (a rank-one term); ``plan`` from :func:`_full_plan`. Returns ``U = Lᵀ`` (upper) with
+    ``L Lᵀ = H``: the change of variables y = U Δu makes the inner problem's Hessian close to the identity.
+    ``None`` if the matrix is not positive definite even with a diagonal shift (the caller falls back to
+    node blocks).
+    """
+    E, L, _ = Hq.shape
+    dev, dt = Hq.device, Hq.dtype
+    n = int(plan["n"])
+    blk = (Hq[:, :, None, :, None] * torch.eye(3, dtype=dt, device=dev)[None, None, :, None, :]).reshape(E, 3 * L, 3 * L)
+    if Hv is not None:
+        blk = blk + Hv
+    Hf = torch.zeros(n * n, dtype=dt, device=dev).index_add_(0, plan["dst"], blk.reshape(-1)[plan["src"]] * plan["coef"])
+    Hf = Hf.reshape(n, n)
+    if gvol is not None:
+        g = gvol.reshape(-1)[plan["ff"]]
+        Hf = Hf + g[:, None] * g[None, :]
+    d = torch.diagonal(Hf)
+    scale = d[d > 0].mean() if bool((d > 0).any()) else torch.tensor(1.0, dtype=dt, device=dev)
+    Hf = Hf + torch.diag(torch.where(d > 1e-12 * scale, torch.zeros_like(d), scale * torch.ones_like(d)))
+    for shift in (1e-12, 1e-9, 1e-6, 1e-3):
+        Lc, info = torch.linalg.cholesky_ex(Hf + shift * scale * torch.eye(n, dtype=dt, device=dev))
+        if int(info) == 0:
+            return {"U": Lc.transpose(0, 1).contiguous()}
+    return None
 
 
 def _node_block_preconditioner(ref: HermiteMesh, free: Tensor, H: Tensor) -> dict[str, Tensor]:
@@ -300,17 +382,32 @@ def fit_surface(
     # Gauss–Newton Hessian of the volume terms at the start. A node's value and derivatives are strongly
     # coupled and differ in scale by element sizes; without this the inner solves crawl.
     pre: dict[str, Tensor] = {}
+    use_full = opts.preconditioner == "full" or (opts.preconditioner == "auto" and 3 * len(free) <= opts.full_limit)
+    plan = _full_plan(ref, free) if use_full else None
 
-    def set_preconditioner(quads: list[ElementQuadratic]) -> None:
-        H = sum(q.H * q.scale for q in quads)  # (E, L, L)
+    def set_preconditioner(quads: list[ElementQuadratic], u: Tensor) -> None:
+        Hq = sum(2 * q.scale * q.H for q in quads)  # (E, L, L): the Hessian of s·tr(XᵀHX) is 2sH
+        pre.clear()
+        if use_full:
+            Hv = _volume_gauss_newton_full(ref, u, J0, gw, V0, opts.volume_local) if opts.volume_local else None
+            gv = _global_volume_gradient(ref, u, gw, V0) * math.sqrt(2 * opts.volume_global) if opts.volume_global else None
+            full = _full_preconditioner(ref, plan, Hq, Hv, gv)
+            if full is not None:
+                pre.update(full)
+                return
+            log.warning("full preconditioner not positive definite: using node blocks")
+        H = Hq
         if opts.volume_local or opts.volume_global:
-            H = H + _volume_gauss_newton(ref, u0, J0, gw, V0, opts.volume_local, opts.volume_global)
+            H = H + _volume_gauss_newton(ref, u, J0, gw, V0, opts.volume_local, opts.volume_global)
         pre.update(_node_block_preconditioner(ref, free, H))
 
-    def params_of(y: Tensor) -> Tensor:
-        packed = torch.zeros(pre["n_slots"], 3, dtype=dtype, device=ref.device).index_copy(0, pre["slot"], y)
-        step = (pre["S"] @ packed.reshape(pre["S"].shape[0], -1, 3)).reshape(-1, 3).index_select(0, pre["slot"])
-        return u_start.index_copy(0, free, u_start[free] + step)
+    def params_of(y: Tensor, base: Tensor) -> Tensor:
+        if "U" in pre:
+            step = torch.linalg.solve_triangular(pre["U"], y.reshape(-1, 1), upper=True).reshape(-1, 3)
+        else:
+            packed = torch.zeros(pre["n_slots"], 3, dtype=dtype, device=ref.device).index_copy(0, pre["slot"], y)
+            step = (pre["S"] @ packed.reshape(pre["S"].shape[0], -1, 3)).reshape(-1, 3).index_select(0, pre["slot"])
+        return base.index_copy(0, free, base[free] + step)
 
     smooth_u = smooth.unshifted(ref)
     zero_q = ElementQuadratic(torch.zeros_like(smooth.H), torch.zeros_like(smooth.b), torch.zeros_like(smooth.c))
@@ -344,7 +441,6 @@ def fit_surface(
         raise MeshError("no data point is usable (all beyond the group's boundary, the cut-off or the normal test)")
     log.info("initial data RMS %.4g mm over %d points", m0["rms"], m0["points_used"])
 
-    x = torch.zeros(len(free), 3, dtype=dtype, device=ref.device, requires_grad=True)
     history: list[dict] = []
     cur = ref
     proj, w, mcur = proj0, w0, m0
@@ -354,37 +450,44 @@ def fit_surface(
         if mcur["points_used"] == 0:
             raise MeshError("no data point is usable from the initial parameters")
     m_start = mcur
-    # The preconditioner comes from the reference's projections, also when starting elsewhere (initial=):
-    # a run continued from a checkpoint then takes exactly the steps an uninterrupted one does.
-    set_preconditioner([data_term(ref, proj0.elements, proj0.xi, pts, w0), smooth] + ([attach] if attach is not None else []))
     f_initial = None
+    u_round = u_start
     prev_rms = mcur["rms"]
     for outer in range(opts.max_outer):
         t_it = time.perf_counter()
         data = data_term(ref, proj.elements, proj.xi, pts, w)
         # All quadratic terms merged into one form for the inner solve (terms stay separate for reporting).
         quad = data + smooth_u + (attach if attach is not None else zero_q)
+        # The preconditioner depends only on the round's start and projections, so a run continued from a
+        # checkpoint (initial=) takes exactly the steps an uninterrupted one does.
+        set_preconditioner([data, smooth] + ([attach] if attach is not None else []), u_round)
+        # Stop the inner solve when the predicted remaining decrease ½‖g‖² in the preconditioned variables
+        # (whose Hessian is close to the identity) falls below inner_tol × the objective.
+        with torch.no_grad():
+            f_round = float(objective(u_round, quad))
+        gtol = math.sqrt(2 * opts.inner_tol * max(f_round, 1e-300))
+        x = torch.zeros(len(free), 3, dtype=dtype, device=ref.device, requires_grad=True)
         opt = torch.optim.LBFGS(
             [x],
             lr=1.0,
             max_iter=opts.max_inner,
             history_size=opts.history_size,
             line_search_fn="strong_wolfe",
-            tolerance_grad=1e-12,
-            tolerance_change=1e-14,
+            tolerance_grad=gtol,
+            tolerance_change=opts.inner_tol * 1e-3 * max(f_round, 1e-300),
         )
         n_eval = [0]
 
         def closure():
             opt.zero_grad()
-            f = objective(params_of(x), quad)
+            f = objective(params_of(x, u_round), quad)
             f.backward()
             n_eval[0] += 1
             return f
 
         opt.step(closure)
         with torch.no_grad():
-            u = params_of(x)
+            u = params_of(x, u_round)
             tv = {k: float(v) for k, v in terms(u, data).items()}
             total = sum(tv.values())
             if f_initial is None:
@@ -397,7 +500,8 @@ def fit_surface(
                     f"{opts.divergence_factor:g} × initial {f_initial:.4g}",
                     history,
                 )
-            cur = ref.with_params(u.detach().clone())
+            u_round = u.detach().clone()
+            cur = ref.with_params(u_round)
             rep = cur.inverted_elements(opts.check_samples)
             if len(rep.elements):
                 raise FitError(
