@@ -25,8 +25,7 @@ from .errors import FacemorphError, MeshError
 from .mesh import HermiteMesh, gauss_dx_dxi
 from .objective import (
     ElementQuadratic,
-    attachment_term,
-    data_term,
+    quadratic_from_points,
     reference_jacobians,
     robust_weights,
     smoothing_term,
@@ -34,7 +33,7 @@ from .objective import (
     volume_terms,
 )
 
-__all__ = ["FitOptions", "FitResult", "FitError", "fit_surface", "projection_metrics", "free_rows"]
+__all__ = ["FitOptions", "FitResult", "FitError", "fit_surface", "fit_surfaces", "projection_metrics", "free_rows"]
 
 log = logging.getLogger(__name__)
 _TRACE = []
@@ -63,7 +62,8 @@ class FitOptions:
     group: str = "skin"
     alpha: tuple[float, float] = (1e-3, 1e-3)  # first-order Sobolev weights (ξ₁, ξ₂ of the face)
     beta: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)  # second-order weights (11, 12, 22)
-    volume_smoothing: float = 0.0  # weight of the Sobolev norm over the volume (α = β = this), mm²
+    volume_smoothing: float = 1e-5  # α = β of the Sobolev norm over the volume (mm²): fixes the motions that
+    # neither data nor volume constrain to first order (a free deep surface sliding), so the fit is well posed
     volume_global: float = 0.0  # k of ((V − V₀)/V₀)²
     volume_local: float = 100.0  # k of ∫(J/J₀ − 1)² dV₀ / V₀ (the default: pointwise incompressibility)
     attachment_weight: float = 1.0
@@ -71,7 +71,7 @@ class FitOptions:
     max_outer: int = 15
     max_inner: int = 100  # L-BFGS iterations per ICP round
     tol: float = 1e-4  # stop when the data RMS changes by less than this fraction between ICP rounds
-    inner_tol: float = 1e-10  # stop an inner solve when its predicted remaining decrease is below this × F
+    inner_tol: float = 1e-7  # stop an inner solve when its predicted remaining decrease is below this × F
     cutoff: float | None = None  # mm: points farther than this from the surface are ignored
     normal_angle: float | None = 60.0  # degrees: max angle between data normal and surface normal
     robust: str = "none"  # none | huber | cauchy | tukey (IRLS in the outer loop)
@@ -336,35 +336,127 @@ def fit_surface(
         MeshError: bad input (NaN points, missing group, no usable data).
         FitError: the fit diverged or inverted an element.
     """
+    (res,) = fit_surfaces(
+        mesh,
+        [points],
+        options,
+        weights=None if weights is None else [weights],
+        normals=None if normals is None else [normals],
+        attachments=None if attachments is None else [attachments],
+        truth=None if truth is None else [truth],
+        callback=None if callback is None else (lambda b, rec: callback(rec)),
+        initial=None if initial is None else [initial],
+        device=device,
+        dtype=dtype,
+    )
+    if isinstance(res, BaseException):
+        raise res
+    return res
+
+
+def _pad(rows: Sequence[Tensor | None], n: int, width: tuple[int, ...], fill, dtype, device) -> Tensor:
+    """Stack per-subject tensors ``(n_b, *width)`` into ``(B, n, *width)``, padding with ``fill``."""
+    out = torch.full((len(rows), n, *width), fill, dtype=dtype, device=device)
+    for b, r in enumerate(rows):
+        if r is not None and len(r):
+            out[b, : len(r)] = torch.as_tensor(r, dtype=dtype, device=device)
+    return out
+
+
+def _per_subject_mean(q: ElementQuadratic, wsum: Tensor) -> ElementQuadratic:
+    """A batched sum form ``(B, ...)`` divided by each subject's total weight: a weighted mean (mm²)."""
+    s = 1.0 / wsum.clamp_min(1e-300)
+    return ElementQuadratic(q.H * s[:, None, None, None], q.b * s[:, None, None, None], q.c * s, 1.0)
+
+
+def fit_surfaces(
+    mesh: HermiteMesh,
+    points: Sequence[Tensor],
+    options: FitOptions | None = None,
+    *,
+    weights: Sequence[Tensor | None] | None = None,
+    normals: Sequence[Tensor | None] | None = None,
+    attachments: Sequence[tuple[Tensor, Tensor, Tensor] | None] | None = None,
+    truth: Sequence[Callable[[HermiteMesh], float] | None] | None = None,
+    callback: Callable[[int, dict], None] | None = None,
+    initial: Sequence[Tensor | None] | None = None,
+    device=None,
+    dtype: torch.dtype = torch.float64,
+) -> list[FitResult | FitError]:
+    """Fit one template to B subjects' points as one batched problem (the leading batch dimension of the
+    parameters): one projection, one objective evaluation and one inner solver call serve all subjects.
+
+    Subjects are independent: each has its own data weights, attachment points, preconditioner, L-BFGS
+    history and line search (:mod:`facemorph.lbfgs`), ICP stopping test and failure checks. A subject
+    that converges or fails is held fixed while the others go on; a failure (divergence, inverted
+    elements) is returned in its place as a :class:`FitError` and does not stop the others.
+
+    Args are as for :func:`fit_surface`, each one a sequence with one entry per subject (``None`` entries
+    allowed); ``callback(b, record)`` is called after each subject's round.
+
+    Returns:
+        one :class:`FitResult` or :class:`FitError` per subject, in order.
+
+    Raises:
+        MeshError: bad input (NaN points, missing group, no usable data for a subject: named by index).
+    """
+    from .lbfgs import lbfgs
     from .projection import project_to_faces
 
     opts = options or FitOptions()
     t_start = time.perf_counter()
     ref = mesh.to(device=device, dtype=dtype)
     if ref.batch_shape != ():
-        raise MeshError("fit_surface fits one subject; batch fits are not supported here")
-    pts = torch.as_tensor(points, dtype=dtype, device=ref.device)
-    if pts.dim() != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
-        raise MeshError(f"points must have shape (N, 3) with N > 0, got {tuple(pts.shape)}")
-    if not bool(torch.isfinite(pts).all()):
-        bad = torch.nonzero(~torch.isfinite(pts).all(-1)).reshape(-1)
-        raise MeshError(f"{len(bad)} data point(s) are not finite (NaN/inf), first indices {bad[:10].tolist()}")
-    nrm = None if normals is None else torch.as_tensor(normals, dtype=dtype, device=ref.device)
-    base_w = None if weights is None else torch.as_tensor(weights, dtype=dtype, device=ref.device)
+        raise MeshError("the template must be one mesh (the subjects are the batch)")
+    B = len(points)
+    if B == 0:
+        raise MeshError("no subjects to fit")
+
+    def per(seq, name):
+        if seq is None:
+            return [None] * B
+        seq = list(seq)
+        if len(seq) != B:
+            raise MeshError(f"{name}: {len(seq)} entries for {B} subjects")
+        return seq
+
+    weights, normals, attachments = per(weights, "weights"), per(normals, "normals"), per(attachments, "attachments")
+    truth, initial = per(truth, "truth"), per(initial, "initial")
+    dev = ref.device
+    pts_l = []
+    for b, pb in enumerate(points):
+        pb = torch.as_tensor(pb, dtype=dtype, device=dev)
+        who = f"subject {b}: " if B > 1 else ""
+        if pb.dim() != 2 or pb.shape[1] != 3 or pb.shape[0] == 0:
+            raise MeshError(f"{who}points must have shape (N, 3) with N > 0, got {tuple(pb.shape)}")
+        if not bool(torch.isfinite(pb).all()):
+            bad = torch.nonzero(~torch.isfinite(pb).all(-1)).reshape(-1)
+            raise MeshError(f"{who}{len(bad)} data point(s) are not finite (NaN/inf), first indices {bad[:10].tolist()}")
+        pts_l.append(pb)
+    n_pts = [len(pb) for pb in pts_l]
+    N = max(n_pts)
+    # Padding rows repeat the subject's first point with weight 0: they project like real points and
+    # contribute nothing.
+    pts = torch.stack([torch.cat([pb, pb[:1].expand(N - len(pb), 3)]) for pb in pts_l])
+    real = torch.arange(N, device=dev)[None, :] < torch.as_tensor(n_pts, device=dev)[:, None]
+    base_w = real.to(dtype) * _pad(weights, N, (), 1.0, dtype, dev)
+    nrm = None if all(x is None for x in normals) else _pad(normals, N, (3,), 0.0, dtype, dev)
     faces = ref.faces_of(opts.group)
     ref.check_inverted(opts.check_samples)
 
     u0 = ref.params.detach().clone()
-    free = torch.as_tensor(free_rows(ref, opts.fixed), device=ref.device)
+    free = torch.as_tensor(free_rows(ref, opts.fixed), device=dev)
     if len(free) == 0:
         raise MeshError("every parameter is held fixed: nothing to fit")
-    u_start = u0
-    if initial is not None:
-        init = torch.as_tensor(initial, dtype=dtype, device=ref.device).detach()
+    u_start = u0.expand(B, *u0.shape).clone()
+    for b, init in enumerate(initial):
+        if init is None:
+            continue
+        init = torch.as_tensor(init, dtype=dtype, device=dev).detach()
         if init.shape != u0.shape or not bool(torch.isfinite(init).all()):
             raise MeshError(f"initial parameters must be finite with shape {tuple(u0.shape)}, got {tuple(init.shape)}")
-        u_start = u0.index_copy(0, free, init[free])
-        ref.with_params(u_start).check_inverted(opts.check_samples)
+        u_start[b] = u0.index_copy(0, free, init[free])
+        ref.with_params(u_start[b]).check_inverted(opts.check_samples)
     J0, gw, V0 = reference_jacobians(ref)
     smooth = smoothing_term(ref, faces, opts.alpha, opts.beta)
     if opts.volume_smoothing:
@@ -372,45 +464,67 @@ def fit_surface(
             smooth.unshifted(ref) + volume_smoothing_term(ref, opts.volume_smoothing, opts.volume_smoothing).unshifted(ref)
         )
     attach = None
-    if attachments is not None:
-        ae, axi, at = attachments
-        attach = attachment_term(ref, torch.as_tensor(ae), torch.as_tensor(axi, dtype=dtype), torch.as_tensor(at, dtype=dtype))
-        attach.scale *= opts.attachment_weight
+    if any(a is not None for a in attachments):
+        A = max(len(a[0]) for a in attachments if a is not None)
+        ae = _pad([None if a is None else a[0] for a in attachments], A, (), 0, torch.long, dev)
+        axi = _pad([None if a is None else a[1] for a in attachments], A, (3,), 0.5, dtype, dev)
+        at = _pad([None if a is None else a[2] for a in attachments], A, (3,), 0.0, dtype, dev)
+        aw = _pad([None if a is None else torch.ones(len(a[0])) for a in attachments], A, (), 0.0, dtype, dev)
+        q = quadratic_from_points(ref, ae, axi, at, aw)
+        attach = _per_subject_mean(q, aw.sum(-1) / opts.attachment_weight)
 
-    # Block-Jacobi preconditioning: L-BFGS works on y with u_free = u0_free + S y, S = L⁻ᵀ per node, where
-    # L Lᵀ is the node's block (all its labels and versions) of the Hessian of the quadratic terms plus the
-    # Gauss–Newton Hessian of the volume terms at the start. A node's value and derivatives are strongly
-    # coupled and differ in scale by element sizes; without this the inner solves crawl.
-    pre: dict[str, Tensor] = {}
+    # Preconditioning: L-BFGS works on y with u_free = u_round_free + S y per subject, S S^T ≈ H⁻¹ for the
+    # round's Hessian approximation H (quadratic terms exact, volume terms Gauss–Newton): a dense Cholesky
+    # factor (S = U⁻¹) up to full_limit free unknowns, else per-node blocks (S = L⁻ᵀ per node). A node's
+    # value and derivatives are strongly coupled and differ in scale by element sizes, and the volume
+    # term couples coordinates and neighbouring nodes; without this the inner solves crawl.
     use_full = opts.preconditioner == "full" or (opts.preconditioner == "auto" and 3 * len(free) <= opts.full_limit)
     plan = _full_plan(ref, free) if use_full else None
+    pre: dict[str, Tensor] = {}
 
-    def set_preconditioner(quads: list[ElementQuadratic], u: Tensor) -> None:
+    def one_preconditioner(quads: list[ElementQuadratic], u: Tensor) -> dict[str, Tensor]:
         Hq = sum(2 * q.scale * q.H for q in quads)  # (E, L, L): the Hessian of s·tr(XᵀHX) is 2sH
-        pre.clear()
         if use_full:
             Hv = _volume_gauss_newton_full(ref, u, J0, gw, V0, opts.volume_local) if opts.volume_local else None
             gv = _global_volume_gradient(ref, u, gw, V0) * math.sqrt(2 * opts.volume_global) if opts.volume_global else None
             full = _full_preconditioner(ref, plan, Hq, Hv, gv)
             if full is not None:
-                pre.update(full)
-                return
+                return full
             log.warning("full preconditioner not positive definite: using node blocks")
         H = Hq
         if opts.volume_local or opts.volume_global:
             H = H + _volume_gauss_newton(ref, u, J0, gw, V0, opts.volume_local, opts.volume_global)
-        pre.update(_node_block_preconditioner(ref, free, H))
+        return _node_block_preconditioner(ref, free, H)
+
+    def set_preconditioner(data: ElementQuadratic, u: Tensor) -> None:
+        parts = []
+        for b in range(B):
+            quads = [ElementQuadratic(data.H[b], data.b[b], data.c[b]), smooth]
+            if attach is not None:
+                quads.append(ElementQuadratic(attach.H[b], attach.b[b], attach.c[b]))
+            parts.append(one_preconditioner(quads, u[b]))
+        pre.clear()
+        if all("U" in p_ for p_ in parts):
+            pre["U"] = torch.stack([p_["U"] for p_ in parts])
+        else:
+            for p_ in parts:
+                if "U" in p_:  # a mixed batch (one subject fell back): node blocks for all
+                    raise FitError("full preconditioner failed for some subjects only; use preconditioner=node")
+            pre.update(S=torch.stack([p_["S"] for p_ in parts]), slot=parts[0]["slot"], n_slots=parts[0]["n_slots"])
+
+    nf = len(free)
 
     def params_of(y: Tensor, base: Tensor) -> Tensor:
+        """Parameters ``(B, P, 3)`` from preconditioned variables ``y`` ``(B, nf·3)`` around ``base``."""
         if "U" in pre:
-            step = torch.linalg.solve_triangular(pre["U"], y.reshape(-1, 1), upper=True).reshape(-1, 3)
+            step = torch.linalg.solve_triangular(pre["U"], y[..., None], upper=True).reshape(B, nf, 3)
         else:
-            packed = torch.zeros(pre["n_slots"], 3, dtype=dtype, device=ref.device).index_copy(0, pre["slot"], y)
-            step = (pre["S"] @ packed.reshape(pre["S"].shape[0], -1, 3)).reshape(-1, 3).index_select(0, pre["slot"])
-        return base.index_copy(0, free, base[free] + step)
+            packed = torch.zeros(B, pre["n_slots"], 3, dtype=dtype, device=dev).index_copy(1, pre["slot"], y.reshape(B, nf, 3))
+            S = pre["S"]
+            step = (S @ packed.reshape(B, S.shape[1], -1, 3)).reshape(B, -1, 3).index_select(1, pre["slot"])
+        return base.index_copy(1, free, base[:, free] + step)
 
     smooth_u = smooth.unshifted(ref)
-    zero_q = ElementQuadratic(torch.zeros_like(smooth.H), torch.zeros_like(smooth.b), torch.zeros_like(smooth.c))
 
     def objective(u: Tensor, quad: ElementQuadratic) -> Tensor:
         f = quad(ref, u)
@@ -427,135 +541,151 @@ def fit_surface(
             out["volume_local"] = opts.volume_local * l
         if attach is not None:
             out["attachment"] = attach(ref, u)
-        return out
+        return {k: v.expand(B) for k, v in out.items()}
 
-    def measure(mesh_now: HermiteMesh):
+    def measure(u: Tensor):
         """Project the data onto the fitting faces (fixed for the next inner solve), weigh, summarise."""
         with torch.no_grad():
-            p = project_to_faces(mesh_now, pts, faces=faces, resolution=opts.resolution)
+            p = project_to_faces(ref.with_params(u), pts, faces=faces, resolution=opts.resolution)
         wt = _weights(p, opts, base_w, nrm)
-        return p, wt, projection_metrics(p, wt)
+        return p, wt, [projection_metrics(_row(p, b), wt[b]) for b in range(B)]
 
-    proj0, w0, m0 = measure(ref)
-    if m0["points_used"] == 0:
-        raise MeshError("no data point is usable (all beyond the group's boundary, the cut-off or the normal test)")
-    log.info("initial data RMS %.4g mm over %d points", m0["rms"], m0["points_used"])
+    def who(b: int) -> str:
+        return f"subject {b}: " if B > 1 else ""
 
-    history: list[dict] = []
-    cur = ref
-    proj, w, mcur = proj0, w0, m0
-    if initial is not None:
-        cur = ref.with_params(u_start)
-        proj, w, mcur = measure(cur)
-        if mcur["points_used"] == 0:
-            raise MeshError("no data point is usable from the initial parameters")
-    m_start = mcur
-    f_initial = None
-    u_round = u_start
-    prev_rms = mcur["rms"]
+    started = any(i is not None for i in initial)
+    proj, w, m0 = measure(u0.expand(B, *u0.shape))  # rms_initial is always the reference's
+    mcur = m0
+    if started:
+        proj, w, mcur = measure(u_start)
+    for b in range(B):
+        if mcur[b]["points_used"] == 0:
+            raise MeshError(f"{who(b)}no data point is usable (all beyond the group's boundary, the cut-off or the "
+                            "normal test)")
+        log.info("%sinitial data RMS %.4g mm over %d points", who(b), m0[b]["rms"], m0[b]["points_used"])
+    m_start = list(mcur)
+    history: list[list[dict]] = [[] for _ in range(B)]
+    results: list[FitResult | FitError | None] = [None] * B
+    active = torch.ones(B, dtype=torch.bool, device=dev)
+    f_initial: list[float | None] = [None] * B
+    prev_rms = [m["rms"] for m in mcur]
+    u_round = u_start.clone()
     for outer in range(opts.max_outer):
         t_it = time.perf_counter()
-        data = data_term(ref, proj.elements, proj.xi, pts, w)
+        data = _per_subject_mean(quadratic_from_points(ref, proj.elements, proj.xi, pts, w), w.sum(-1))
         # All quadratic terms merged into one form for the inner solve (terms stay separate for reporting).
-        quad = data + smooth_u + (attach if attach is not None else zero_q)
+        quad = data + smooth_u + attach if attach is not None else data + smooth_u
         # The preconditioner depends only on the round's start and projections, so a run continued from a
         # checkpoint (initial=) takes exactly the steps an uninterrupted one does.
-        set_preconditioner([data, smooth] + ([attach] if attach is not None else []), u_round)
-        # Stop the inner solve when the predicted remaining decrease ½‖g‖² in the preconditioned variables
-        # (whose Hessian is close to the identity) falls below inner_tol × the objective.
-        with torch.no_grad():
-            f_round = float(objective(u_round, quad))
-        gtol = math.sqrt(2 * opts.inner_tol * max(f_round, 1e-300))
-        x = torch.zeros(len(free), 3, dtype=dtype, device=ref.device, requires_grad=True)
-        opt = torch.optim.LBFGS(
-            [x],
-            lr=1.0,
-            max_iter=opts.max_inner,
-            history_size=opts.history_size,
-            line_search_fn="strong_wolfe",
-            tolerance_grad=gtol,
-            tolerance_change=opts.inner_tol * 1e-3 * max(f_round, 1e-300),
-        )
-        n_eval = [0]
+        set_preconditioner(data, u_round)
 
-        def closure():
-            opt.zero_grad()
-            f = objective(params_of(x, u_round), quad)
-            f.backward()
-            n_eval[0] += 1
-            return f
+        def fun(y: Tensor) -> tuple[Tensor, Tensor]:
+            with torch.enable_grad():
+                yy = y.detach().requires_grad_(True)
+                f = objective(params_of(yy, u_round), quad)
+                (g,) = torch.autograd.grad(f.sum(), yy)
+            return f.detach(), g
 
-        opt.step(closure)
+        y, info = lbfgs(fun, torch.zeros(B, nf * 3, dtype=dtype, device=dev), max_iter=opts.max_inner,
+                        history=opts.history_size, tol=opts.inner_tol, active=active)
         with torch.no_grad():
-            u = params_of(x, u_round)
-            tv = {k: float(v) for k, v in terms(u, data).items()}
+            u = params_of(y, u_round)
+            tv_all = terms(u, data)
+            if None in f_initial:
+                f0_all = terms(u_start, data)
+            u_round = torch.where(active[:, None, None], u, u_round).detach().clone()
+            proj, w, mcur = measure(u_round)
+            V = ref.volume(params=u_round)
+            V = V.expand(B) if V.dim() == 0 else V
+        for b in range(B):
+            if not bool(active[b]):
+                continue
+            tv = {k: float(v[b]) for k, v in tv_all.items()}
             total = sum(tv.values())
-            if f_initial is None:
-                f_initial = max(float(sum(terms(u_start, data).values())), 1e-300)
-            if not all(math.isfinite(v) for v in tv.values()) or not bool(torch.isfinite(u).all()):
-                raise FitError(f"fit diverged at outer iteration {outer + 1}: non-finite objective or parameters", history)
-            if total > opts.divergence_factor * f_initial:
-                raise FitError(
-                    f"fit diverged at outer iteration {outer + 1}: objective {total:.4g} > "
-                    f"{opts.divergence_factor:g} × initial {f_initial:.4g}",
-                    history,
-                )
-            u_round = u.detach().clone()
-            cur = ref.with_params(u_round)
-            rep = cur.inverted_elements(opts.check_samples)
-            if len(rep.elements):
-                raise FitError(
-                    f"fit inverted {len(rep.elements)} element(s) at outer iteration {outer + 1}: identifiers "
-                    f"{rep.element_ids[:20].tolist()}; raise the volume weight or the smoothing",
-                    history,
-                    rep.element_ids.tolist(),
-                    cur,
-                )
-            proj, w, mcur = measure(cur)
-            V = float(cur.volume())
+            if f_initial[b] is None:
+                f_initial[b] = max(float(sum(v[b] for v in f0_all.values())), 1e-300)
+            err = None
+            cur = ref.with_params(u_round[b])
+            if not all(math.isfinite(v) for v in tv.values()) or not bool(torch.isfinite(u_round[b]).all()):
+                err = FitError(f"{who(b)}fit diverged at outer iteration {outer + 1}: non-finite objective or "
+                               "parameters", history[b])
+            elif total > opts.divergence_factor * f_initial[b]:
+                err = FitError(f"{who(b)}fit diverged at outer iteration {outer + 1}: objective {total:.4g} > "
+                               f"{opts.divergence_factor:g} × initial {f_initial[b]:.4g}", history[b])
+            else:
+                rep = cur.inverted_elements(opts.check_samples)
+                if len(rep.elements):
+                    err = FitError(
+                        f"{who(b)}fit inverted {len(rep.elements)} element(s) at outer iteration {outer + 1}: "
+                        f"identifiers {rep.element_ids[:20].tolist()}; raise the volume weight or the smoothing",
+                        history[b], rep.element_ids.tolist(), cur,
+                    )
+            if err is not None:
+                results[b] = err
+                active[b] = False
+                log.error("%s", err)
+                continue
+            mb = mcur[b]
             rec = {
                 "iteration": outer + 1,
                 **tv,
                 "objective": total,
-                "rms": mcur["rms"],
-                "max": mcur["max"],
-                "points_used": mcur["points_used"],
-                "volume_change_percent": 100 * (V - float(V0)) / float(V0),
+                "rms": mb["rms"],
+                "max": mb["max"],
+                "points_used": mb["points_used"],
+                "volume_change_percent": 100 * (float(V[b]) - float(V0)) / float(V0),
                 "min_jacobian": float(rep.min_jacobian.min()),
-                "evaluations": n_eval[0],
+                "evaluations": info.evaluations,
                 "time_s": time.perf_counter() - t_it,
             }
-            if truth is not None:
-                rec["material_rms"] = float(truth(cur))
-        history.append(rec)
-        log.info(
-            "outer %d: data RMS %.4g mm, max %.4g, volume %+.4f %%, %d evaluations",
-            rec["iteration"], rec["rms"], rec["max"], rec["volume_change_percent"], rec["evaluations"],
-        )
-        if callback is not None:
-            callback(rec)
-        if abs(prev_rms - mcur["rms"]) <= opts.tol * max(prev_rms, 1e-12):
+            if truth[b] is not None:
+                rec["material_rms"] = float(truth[b](cur))
+            history[b].append(rec)
+            log.info(
+                "%souter %d: data RMS %.4g mm, max %.4g, volume %+.4f %%, %d evaluations",
+                who(b), rec["iteration"], rec["rms"], rec["max"], rec["volume_change_percent"], rec["evaluations"],
+            )
+            if callback is not None:
+                callback(b, rec)
+            if abs(prev_rms[b] - mb["rms"]) <= opts.tol * max(prev_rms[b], 1e-12):
+                active[b] = False
+            prev_rms[b] = mb["rms"]
+        if not bool(active.any()):
             break
-        prev_rms = mcur["rms"]
 
-    metrics = {
-        "rms_initial": m0["rms"],
-        "max_initial": m0["max"],
-        "rms_start": m_start["rms"],
-        "rms_final": mcur["rms"],
-        "max_final": mcur["max"],
-        "points_used": mcur["points_used"],
-        "points": int(pts.shape[0]),
-        "volume_initial": float(V0),
-        "volume_final": history[-1]["volume_change_percent"] / 100 * float(V0) + float(V0),
-        "volume_change_percent": history[-1]["volume_change_percent"],
-        "abs_volume_change_percent": abs(history[-1]["volume_change_percent"]),
-        "min_jacobian": history[-1]["min_jacobian"],
-        "iterations": len(history),
-        "evaluations": sum(h["evaluations"] for h in history),
-        "time_s": time.perf_counter() - t_start,
-    }
-    if truth is not None:
-        metrics["material_rms_initial"] = float(truth(ref))
-        metrics["material_rms_final"] = history[-1]["material_rms"]
-    return FitResult(cur, metrics, history, opts)
+    t_total = time.perf_counter() - t_start
+    for b in range(B):
+        if results[b] is not None:
+            continue
+        h = history[b]
+        metrics = {
+            "rms_initial": m0[b]["rms"],
+            "max_initial": m0[b]["max"],
+            "rms_start": m_start[b]["rms"],
+            "rms_final": mcur[b]["rms"],
+            "max_final": mcur[b]["max"],
+            "points_used": mcur[b]["points_used"],
+            "points": n_pts[b],
+            "volume_initial": float(V0),
+            "volume_final": h[-1]["volume_change_percent"] / 100 * float(V0) + float(V0),
+            "volume_change_percent": h[-1]["volume_change_percent"],
+            "abs_volume_change_percent": abs(h[-1]["volume_change_percent"]),
+            "min_jacobian": h[-1]["min_jacobian"],
+            "iterations": len(h),
+            "evaluations": sum(r["evaluations"] for r in h),
+            "time_s": t_total,
+        }
+        if B > 1:
+            metrics["batch_size"] = B
+        if truth[b] is not None:
+            metrics["material_rms_initial"] = float(truth[b](ref))
+            metrics["material_rms_final"] = h[-1]["material_rms"]
+        results[b] = FitResult(ref.with_params(u_round[b].clone()), metrics, h, opts)
+    return results  # type: ignore[return-value]
+
+
+def _row(p, b: int):
+    """Subject ``b`` of a batched projection (only the fields :func:`projection_metrics` reads)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(distance=p.distance[b])

@@ -67,7 +67,7 @@ def test_fit_surface_failed_fit_exit_code(tmp_path, capsys):
     pts = pts - 40 * pts / np.linalg.norm(pts, axis=1, keepdims=True)
     np.save(tmp_path / "p.npy", pts)
     rc = main(["fit-surface", str(tmp_path / "ref.exf"), str(tmp_path / "p.npy"), "-o", str(tmp_path / "out.exf"),
-               "volume_local=0", "exclude_boundary=false", "normal_angle=null", "max_outer=3"])
+               "volume_local=0", "volume_smoothing=0", "exclude_boundary=false", "normal_angle=null", "max_outer=3"])
     assert rc == 3, capsys.readouterr()
     assert "inverted" in capsys.readouterr().err
     assert not (tmp_path / "out.exf").exists()

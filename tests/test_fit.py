@@ -7,7 +7,7 @@ import torch
 
 from facemorph import MeshError
 from facemorph.builders import shell_mesh
-from facemorph.fit import FitError, FitOptions, fit_surface, free_rows
+from facemorph.fit import FitError, FitOptions, FitResult, fit_surface, free_rows
 from facemorph.synthetic import make_case
 
 
@@ -146,3 +146,73 @@ def test_rounds_from_initial_parameters_equal_one_multi_round_fit(sag):
     assert second.metrics["rms_initial"] == both.metrics["rms_initial"]
     assert second.metrics["rms_start"] == pytest.approx(first.metrics["rms_final"])
     assert second.metrics["volume_change_percent"] == pytest.approx(both.metrics["volume_change_percent"], abs=1e-9)
+
+
+# ------------------------------------------------------------------------------------- batched fitting
+@pytest.fixture(scope="module")
+def small_subjects():
+    from facemorph.builders import shell_mesh
+
+    mesh = shell_mesh((4, 3, 1))
+    cases = [make_case("sag", mesh, n_points=800 + 150 * i, seed=10 + i, n_attachments=10 + 5 * i) for i in range(2)]
+    cases.append(make_case("cheek", mesh, n_points=900, seed=12, n_attachments=12))
+    return mesh, cases
+
+
+def test_batched_fit_equals_one_fit_per_subject(small_subjects):
+    """Subjects of different sizes fitted as one batched problem get each subject's own fit."""
+    from facemorph.fit import fit_surfaces
+
+    mesh, cases = small_subjects
+    opts = FitOptions(max_outer=3, max_inner=40)
+    batched = fit_surfaces(mesh, [c.points for c in cases], opts, attachments=[c.attachments for c in cases],
+                           truth=[_material_rms(c) for c in cases])
+    for c, rb in zip(cases, batched):
+        ra = fit_surface(mesh, c.points, opts, attachments=c.attachments, truth=_material_rms(c))
+        assert isinstance(rb, FitResult)
+        assert torch.allclose(rb.mesh.params, ra.mesh.params, atol=1e-6, rtol=0)
+        assert rb.metrics["iterations"] == ra.metrics["iterations"]
+        for k in ("rms_initial", "rms_final", "volume_change_percent", "material_rms_final"):
+            assert rb.metrics[k] == pytest.approx(ra.metrics[k], rel=1e-6, abs=1e-8), k
+        assert rb.metrics["points"] == len(c.points) and rb.metrics["batch_size"] == 3
+
+
+def test_batched_fit_isolates_a_failing_subject(small_subjects):
+    """A subject whose attachments fold elements fails with its own FitError; the others finish as alone."""
+    from facemorph.fit import fit_surfaces
+
+    mesh, cases = small_subjects
+    opts = FitOptions(volume_local=0.0, attachment_weight=1e4, max_outer=3, max_inner=40)
+    ae, axi, at = cases[1].attachments
+    outward = (ae, axi, at + 40.0 * at / at.norm(dim=-1, keepdim=True))  # deep points dragged through the skin
+    out = fit_surfaces(mesh, [cases[0].points, cases[1].points], opts, attachments=[cases[0].attachments, outward])
+    assert isinstance(out[1], FitError) and "subject 1" in str(out[1]) and "inverted" in str(out[1])
+    assert out[1].elements
+    alone = fit_surface(mesh, cases[0].points, opts, attachments=cases[0].attachments)
+    assert isinstance(out[0], FitResult)
+    # Without the volume term (volume_local=0, needed to fold elements) the problem is poorly conditioned and
+    # rounding differences of the batched kernels grow to ~1e-3 mm; the data fit agrees to 1e-6.
+    assert torch.allclose(out[0].mesh.params, alone.mesh.params, atol=1e-2, rtol=0)
+    assert out[0].metrics["rms_final"] == pytest.approx(alone.metrics["rms_final"], rel=1e-6)
+
+
+def test_batched_lbfgs_line_searches_are_per_subject():
+    """Two quadratics of very different scale: each converges as it does alone (one shared step would not)."""
+    from facemorph.lbfgs import lbfgs
+
+    g = torch.Generator().manual_seed(0)
+    n = 12
+    A = [torch.diag(torch.linspace(1, 3, n, dtype=torch.float64)), 1e4 * torch.diag(torch.linspace(1, 30, n, dtype=torch.float64))]
+    bvec = torch.randn(2, n, dtype=torch.float64, generator=g)
+
+    def fun(x, which=(0, 1)):
+        f = torch.stack([0.5 * x[i] @ A[k] @ x[i] - bvec[k] @ x[i] + 1.0 for i, k in enumerate(which)])
+        gr = torch.stack([A[k] @ x[i] - bvec[k] for i, k in enumerate(which)])
+        return f, gr
+
+    x, info = lbfgs(fun, torch.zeros(2, n, dtype=torch.float64), max_iter=200, tol=1e-20)
+    for k in (0, 1):
+        xs, inf1 = lbfgs(lambda z: fun(z, (k,)), torch.zeros(1, n, dtype=torch.float64), max_iter=200, tol=1e-20)
+        assert torch.allclose(x[k], xs[0], atol=1e-12, rtol=1e-10)
+        assert int(info.iterations[k]) == int(inf1.iterations[0])
+        assert torch.allclose(x[k], torch.linalg.solve(A[k], bvec[k]), atol=1e-8, rtol=1e-8)

@@ -1,0 +1,147 @@
+"""A batched L-BFGS: B independent problems minimised side by side, each with its own line search.
+
+The fit's inner solve works in preconditioned variables whose Hessian is close to the identity, so the
+unit step is the natural trial step and a backtracking (Armijo) line search is enough. Stacking B subjects
+into one ``torch.optim.LBFGS`` would couple them: one step length for all, curvature pairs and the
+two-loop recursion's scalars taken over the concatenated vector (one subject's scale distorts another's
+direction), and a single stopping test (a finished subject keeps being moved while the slowest one
+converges). Here every subject has its own history, step length, curvature test and stopping test; only
+the objective evaluations are shared (one batched call for all subjects). With B = 1 it is plain L-BFGS.
+
+This module imports torch only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+__all__ = ["LBFGSInfo", "lbfgs"]
+
+
+@dataclass
+class LBFGSInfo:
+    """What :func:`lbfgs` did: shared evaluations, and per subject iterations, stop reason and values."""
+
+    evaluations: int
+    iterations: Tensor  # (B,) long
+    converged: Tensor  # (B,) bool: stopped by the tolerance (not by max_iter or a failed line search)
+    f: Tensor  # (B,)
+
+
+def lbfgs(
+    fun: Callable[[Tensor], tuple[Tensor, Tensor]],
+    x0: Tensor,
+    *,
+    max_iter: int = 100,
+    history: int = 20,
+    tol: float = 1e-10,
+    c1: float = 1e-4,
+    max_backtracks: int = 30,
+    active: Tensor | None = None,
+    unit_gamma: bool = False,
+) -> tuple[Tensor, LBFGSInfo]:
+    """Minimise B independent objectives ``fun(x) -> (f (B,), ∇f (B, n))`` from ``x0`` ``(B, n)``.
+
+    A subject stops when the predicted remaining decrease ½‖g‖² (exact for an identity Hessian) or the last
+    decrease falls below ``tol · |f|``, when its line search fails (no Armijo decrease in
+    ``max_backtracks`` halvings: it is at the limit of precision), or after ``max_iter`` iterations.
+    Subjects with ``active`` False are held where they are. Non-finite trial values count as failed
+    trials (the step is halved).
+
+    Returns:
+        the minimisers ``(B, n)`` and an :class:`LBFGSInfo`.
+    """
+    B, n = x0.shape
+    dev, dt = x0.device, x0.dtype
+    x = x0.detach().clone()
+    f, g = fun(x)
+    evals = 1
+    act = torch.ones(B, dtype=torch.bool, device=dev) if active is None else active.clone().to(dev)
+    conv = torch.zeros(B, dtype=torch.bool, device=dev)
+    its = torch.zeros(B, dtype=torch.long, device=dev)
+    m = max(1, history)
+    S = torch.zeros(B, m, n, dtype=dt, device=dev)
+    Y = torch.zeros_like(S)
+    rho = torch.zeros(B, m, dtype=dt, device=dev)
+    gamma = torch.ones(B, dtype=dt, device=dev)
+    k = 0
+
+    def small(fv: Tensor, gv: Tensor) -> Tensor:
+        return 0.5 * (gv * gv).sum(-1) <= tol * fv.abs().clamp_min(torch.finfo(dt).tiny)
+
+    done = small(f, g) & act
+    conv |= done
+    act &= ~done
+    for _ in range(max_iter):
+        if not bool(act.any()):
+            break
+        # Two-loop recursion, per subject (slots without a valid pair have rho = 0 and drop out).
+        q = g.clone()
+        alphas = []
+        for j in range(min(k, m)):
+            i = (k - 1 - j) % m
+            a = rho[:, i] * (S[:, i] * q).sum(-1)
+            q -= a[:, None] * Y[:, i]
+            alphas.append((i, a))
+        r = q if unit_gamma else gamma[:, None] * q
+        for i, a in reversed(alphas):
+            bb = rho[:, i] * (Y[:, i] * r).sum(-1)
+            r += S[:, i] * (a - bb)[:, None]
+        d = -r
+        gd = (g * d).sum(-1)
+        bad = gd >= 0  # not a descent direction (should not happen): steepest descent, history dropped
+        if bool(bad.any()):
+            d = torch.where(bad[:, None], -g, d)
+            gd = torch.where(bad, -(g * g).sum(-1), gd)
+            rho[bad] = 0
+            gamma[bad] = 1
+        d = d * act[:, None]
+        t = torch.ones(B, dtype=dt, device=dev)
+        need = act.clone()
+        x_new, f_new, g_new = x.clone(), f.clone(), g.clone()
+        for _ls in range(max_backtracks):
+            xt = torch.where(need[:, None], x + t[:, None] * d, x_new)
+            ft, gt = fun(xt)
+            evals += 1
+            fin = torch.isfinite(ft) & torch.isfinite(gt).all(-1)
+            ok = need & fin & (ft <= f + c1 * t * gd)
+            x_new = torch.where(ok[:, None], xt, x_new)
+            f_new = torch.where(ok, ft, f_new)
+            g_new = torch.where(ok[:, None], gt, g_new)
+            need &= ~ok
+            if not bool(need.any()):
+                break
+            # Shrink by the minimiser of the cubic through (0, f, f') and (t, f_t, f_t'), kept within
+            # [0.01 t, 0.5 t] (halving where the values are not finite or the cubic has no minimum).
+            gdt = (torch.where(fin[:, None], gt, torch.zeros_like(gt)) * d).sum(-1)
+            ftf = torch.where(fin, ft, f)
+            d1 = gd + gdt - 3 * (f - ftf) / (-t)
+            disc = d1 * d1 - gd * gdt
+            d2 = disc.clamp_min(0).sqrt()
+            tc = t - t * (gdt + d2 - d1) / (gdt - gd + 2 * d2)
+            tc = torch.where(fin & (disc >= 0) & torch.isfinite(tc), tc, 0.5 * t)
+            t = torch.where(need, torch.minimum(torch.maximum(tc, 0.01 * t), 0.5 * t), t)
+        stalled = need  # no decrease found: at the limit of precision
+        moved = act & ~stalled
+        its += moved.long()
+        s = x_new - x
+        yv = g_new - g
+        sy = (s * yv).sum(-1)
+        yy = (yv * yv).sum(-1)
+        upd = moved & (sy > 1e-12 * yy.sqrt() * s.norm(dim=-1))
+        i = k % m
+        S[:, i] = torch.where(upd[:, None], s, torch.zeros_like(s))
+        Y[:, i] = torch.where(upd[:, None], yv, torch.zeros_like(yv))
+        rho[:, i] = torch.where(upd, 1 / torch.where(upd, sy, torch.ones_like(sy)), torch.zeros_like(sy))
+        gamma = torch.where(upd, sy / torch.where(upd, yy, torch.ones_like(yy)), gamma)
+        k += 1
+        decrease = f - f_new
+        x, f, g = x_new, f_new, g_new
+        done = moved & (small(f, g) | (decrease <= 1e-3 * tol * f.abs()))
+        conv |= done
+        act &= ~(done | stalled)
+    return x, LBFGSInfo(evals, its, conv, f)
