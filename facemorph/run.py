@@ -62,7 +62,7 @@ from torch import Tensor
 
 from .config import ConfigError
 from .errors import FacemorphError, MeshError
-from .fit import FitError, FitOptions, fit_surface
+from .fit import FitError, FitOptions, fit_surfaces
 from .io.atomic import json_safe
 from .mesh import HermiteMesh
 from .runconfig import (
@@ -75,7 +75,7 @@ from .runconfig import (
     with_overrides,
 )
 
-__all__ = ["run", "prepare", "RunResult", "Inputs", "Truth", "shell_face_model", "package_versions", "table_markdown",
+__all__ = ["run", "run_many", "prepare", "RunResult", "Inputs", "Truth", "shell_face_model", "package_versions", "table_markdown",
            "cli_fit", "CHECKPOINT_VERSION"]
 
 log = logging.getLogger(__name__)
@@ -140,7 +140,23 @@ def _template(what: str):
                           f"available in this installation ({exc})") from None
 
 
+#: Builtin models built in this process, by (builtin, shape): a batch worker builds the fsaverage model once.
+_BUILTIN_CACHE: dict[tuple, _Model] = {}
+
+
 def _load_model(cfg: RunConfig) -> _Model:
+    m = cfg.model
+    if m.builtin:
+        key = (m.builtin, tuple(m.shape))
+        if key not in _BUILTIN_CACHE:
+            _BUILTIN_CACHE[key] = _build_model(cfg)
+        c = _BUILTIN_CACHE[key]
+        return dataclasses.replace(c, host=c.host.with_params(c.host.params.detach().clone()),
+                                   muscles={k: v.with_params(v.params.detach().clone()) for k, v in c.muscles.items()})
+    return _build_model(cfg)
+
+
+def _build_model(cfg: RunConfig) -> _Model:
     from .io import read_mesh
 
     m = cfg.model
@@ -613,58 +629,99 @@ def _append_jsonl(path: Path, rec: dict) -> None:
         os.fsync(fh.fileno())
 
 
-def _rounds(
-    cfg: RunConfig,
-    inp: Inputs,
-    run_dir: Path,
-    params: Tensor,
-    history: list[dict],
-    converged: bool,
-    fingerprint: str,
-    callback: Callable[[dict], None] | None,
-) -> tuple[Tensor, list[dict], bool]:
-    """ICP rounds from ``len(history)`` to ``fit.max_outer``; each one checkpointed before it is reported."""
-    opts: FitOptions = cfg.fit
+@dataclass
+class _Run:
+    """One subject's run between :func:`_begin` and :func:`_finish`."""
+
+    cfg: RunConfig
+    inp: Inputs
+    d: Path
+    fingerprint: str
+    params: Tensor
+    history: list[dict]
+    converged: bool
+    resumed_from: int | None
+    t0: float
+
+    @property
+    def pending(self) -> bool:
+        return not self.converged and len(self.history) < self.cfg.fit.max_outer
+
+
+def _rounds(runs: Sequence[_Run], callback: Callable[[int, dict], None] | None) -> dict[int, FitError]:
+    """ICP rounds of every run from ``len(history)`` to ``fit.max_outer``, each checkpointed before it is
+    reported. The runs share one template and one ``fit`` section and are fitted as one batched problem
+    (:func:`facemorph.fit.fit_surfaces`); a run that converges drops out, one that fails is returned."""
+    errors: dict[int, FitError] = {}
+    if not runs:
+        return errors
+    opts: FitOptions = runs[0].cfg.fit
     one = dataclasses.replace(opts, max_outer=1)
-    ref = inp.host
+    ref = runs[0].inp.host
     V0 = float(ref.volume())
-    truth_fn = None
-    if inp.truth is not None:
-        me, mxi = inp.truth.material
-        target = inp.truth.positions(ref, me, mxi)
-        truth_fn = lambda m: inp.truth.rms(ref, m, me, mxi, target)  # noqa: E731
-    while not converged and len(history) < opts.max_outer:
-        k = len(history) + 1
-        recs: list[dict] = []
+    truths = []
+    for r in runs:
+        fn = None
+        if r.inp.truth is not None:
+            me, mxi = r.inp.truth.material
+            target = r.inp.truth.positions(ref, me, mxi)
+            fn = (lambda t, me, mxi, target: (lambda m: t.rms(ref, m, me, mxi, target)))(r.inp.truth, me, mxi, target)
+        truths.append(fn)
+    while True:
+        act = [i for i, r in enumerate(runs) if r.pending and i not in errors]
+        if not act:
+            return errors
+        recs: dict[int, list[dict]] = {i: [] for i in range(len(act))}
         # One ICP round from the checkpointed parameters; the original model stays the reference of the
         # volume and smoothing terms, so the rounds are exactly fit_surface's own multi-round fit.
-        res = fit_surface(ref, inp.points, one, normals=inp.normals, attachments=inp.attachments, truth=truth_fn,
-                          callback=recs.append, initial=params, device=inp.device, dtype=inp.dtype)
-        params = res.mesh.params.detach().to("cpu", torch.float64).clone()
-        rec = dict(recs[-1])
-        prev, rms = res.metrics["rms_start"], res.metrics["rms_final"]
-        converged = abs(prev - rms) <= opts.tol * max(prev, 1e-12)  # fit_surface's own stopping rule
-        V = float(ref.with_params(params).volume())
-        rec.update({
-            "round": k,
-            "iteration": k,
-            "rms_initial": prev,
-            "material_rms_initial": res.metrics.get("material_rms_initial"),
-            "volume_change_percent_round": rec.get("volume_change_percent"),
-            "volume_change_percent": 100 * (V - V0) / V0,
-            "converged": converged,
-        })
-        history = history + [rec]
-        _checkpoint(run_dir / "checkpoint.pt", {
-            "version": CHECKPOINT_VERSION, "round": k, "params": params, "history": history, "converged": converged,
-            "fingerprint": fingerprint, "points_sha256": inp.digest,
-        })
-        _append_jsonl(run_dir / "metrics.jsonl", rec)
-        log.info("round %d/%d: data RMS %.4g mm (max %.4g), volume %+.5f %%%s", k, opts.max_outer, rec["rms"],
-                 rec["max"], rec["volume_change_percent"], ", converged" if converged else "")
-        if callback is not None:
-            callback(rec)
-    return params, history, converged
+        out = fit_surfaces(
+            ref, [runs[i].inp.points for i in act], one,
+            normals=[runs[i].inp.normals for i in act], attachments=[runs[i].inp.attachments for i in act],
+            truth=[truths[i] for i in act], callback=lambda b, rec: recs[b].append(rec),
+            initial=[runs[i].params for i in act], device=runs[act[0]].inp.device, dtype=runs[act[0]].inp.dtype,
+        )
+        for b, (i, res) in enumerate(zip(act, out)):
+            r = runs[i]
+            if isinstance(res, FitError):
+                res.history = list(r.history) + list(res.history)
+                errors[i] = res
+                continue
+            k = len(r.history) + 1
+            r.params = res.mesh.params.detach().to("cpu", torch.float64).clone()
+            rec = dict(recs[b][-1])
+            prev, rms = res.metrics["rms_start"], res.metrics["rms_final"]
+            r.converged = abs(prev - rms) <= opts.tol * max(prev, 1e-12)  # fit_surface's own stopping rule
+            V = float(ref.with_params(r.params).volume())
+            rec.update({
+                "round": k,
+                "iteration": k,
+                "rms_initial": prev,
+                "material_rms_initial": res.metrics.get("material_rms_initial"),
+                "volume_change_percent_round": rec.get("volume_change_percent"),
+                "volume_change_percent": 100 * (V - V0) / V0,
+                "converged": r.converged,
+            })
+            if len(act) > 1:
+                rec["batch_size"] = len(act)
+            r.history = r.history + [rec]
+            _checkpoint(r.d / "checkpoint.pt", {
+                "version": CHECKPOINT_VERSION, "round": k, "params": r.params, "history": r.history,
+                "converged": r.converged, "fingerprint": r.fingerprint, "points_sha256": r.inp.digest,
+            })
+            _append_jsonl(r.d / "metrics.jsonl", rec)
+            msg = (f"round {k}/{opts.max_outer}: data RMS {rec['rms']:.4g} mm (max {rec['max']:.4g}), volume "
+                   f"{rec['volume_change_percent']:+.5f} %" + (", converged" if r.converged else ""))
+            if len(runs) == 1:
+                log.info("%s", msg)
+            else:  # several runs share this process's log: each round line goes to its own run.log
+                _log_line(r.d, msg)
+            if callback is not None:
+                callback(i, rec)
+
+
+def _log_line(d: Path, msg: str, level: str = "INFO") -> None:
+    with open(d / "run.log", "a", encoding="utf-8") as fh:
+        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {level} facemorph.run: {msg}\n")
 
 
 def _muscle_rows(cfg: RunConfig, inp: Inputs, moved: dict[str, HermiteMesh]) -> dict[str, dict]:
@@ -883,80 +940,178 @@ def run(
     t0 = time.perf_counter()
     cfg = load_config(config, overrides) if not isinstance(config, RunConfig) else with_overrides(config, overrides)
     runlog = _RunLog()
+    r: _Run | None = None
     try:
-        inp = prepare(cfg)
-        d = _choose_run_dir(cfg, run_dir, resume)
-        fingerprint = json.dumps(json_safe(_fingerprint(cfg)), sort_keys=True)
-        params, history, converged, resumed_from = inp.host.params.detach().to("cpu", torch.float64).clone(), [], False, None
-        if resume and (d / "checkpoint.pt").exists():
-            ck = _load_checkpoint(d / "checkpoint.pt")
-            old, now = json.loads(ck["fingerprint"]), json.loads(fingerprint)
-            diff = sorted(k for k in set(old) | set(now) if old.get(k) != now.get(k))
-            if diff:
-                shown = "; ".join(f"{k}: {old.get(k)!r} in the run, {now.get(k)!r} now" for k in diff[:6])
-                raise ConfigError(f"--resume {d}: the config differs from the checkpointed run ({shown}); only "
-                                  "fit.max_outer, name and output.* may change")
-            if ck["points_sha256"] != inp.digest:
-                raise ConfigError(f"--resume {d}: the data points differ from the checkpointed run's (scan file changed?)")
-            if ck["round"] > cfg.fit.max_outer:
-                raise ConfigError(f"--resume {d}: the checkpoint is at round {ck['round']}, beyond fit.max_outer="
-                                  f"{cfg.fit.max_outer}")
-            params = ck["params"].to(torch.float64)
-            if params.shape != inp.host.params.shape:
-                raise ConfigError(f"--resume {d}: checkpoint parameters {tuple(params.shape)} do not fit the host "
-                                  f"{tuple(inp.host.params.shape)}")
-            history, converged, resumed_from = list(ck["history"]), bool(ck["converged"]), int(ck["round"])
-        if not resume and d.exists():
-            shutil.rmtree(d)  # only a facemorph run dir with output.overwrite gets here (see _choose_run_dir)
-        d.mkdir(parents=True, exist_ok=True)
-        for stale in ("DONE", "FAILED", "metrics.json", "metrics.md"):
-            (d / stale).unlink(missing_ok=True)
-        runlog.open(d / "run.log")
-        from .io.atomic import atomic_write_text
-
-        log.info("%s run %s in %s (config %s)", "resuming" if resume else "starting", cfg.name, d, cfg.source)
-        if resumed_from is not None:
-            log.info("resuming after round %d%s", resumed_from, " (converged)" if converged else "")
-        atomic_write_text(d / "config.resolved.yaml", dump_config(cfg))
-        atomic_write_text(d / "versions.json", _json(package_versions()))
-        atomic_write_text(d / "metrics.jsonl", "".join(json.dumps(json_safe(h), allow_nan=False) + "\n" for h in history))
-        np.save(d / "scan_points.npy", inp.points.numpy())
-        if inp.transform is not None:
-            inp.transform.to_json(d / "transform.json")
-        log.info("model %s: %r; %d muscles %s", inp.model_source, inp.host, len(inp.muscles), list(inp.muscles))
-        log.info("data: %s, %d points", inp.scan_source, len(inp.points))
-        try:
-            params, history, converged = _rounds(cfg, inp, d, params, history, converged, fingerprint, callback)
-        except FitError as exc:
-            atomic_write_text(d / "FAILED", f"{exc}\n")
-            log.error("fit failed: %s", exc)
-            raise
-        except KeyboardInterrupt:
-            log.warning("interrupted after round %d; continue with --resume", _checkpoint_round(d))
-            raise
-        fitted = inp.host.with_params(params)
-        if inp.embedded is None:
-            moved = {}
-        elif cfg.transfer.method == "first_order":
-            moved = inp.embedded.transfer_first_order(fitted)
-        else:
-            moved = inp.embedded.transfer(fitted)
-        moved = {k: v.with_params(v.params.detach()) for k, v in moved.items()}
-        files = _write_outputs(cfg, inp, fitted, moved, d)
-        if cfg.output.figures:
-            files += _figures(cfg, inp, fitted, moved, history, d)
-        metrics = _metrics(cfg, inp, fitted, moved, history, converged, resumed_from, time.perf_counter() - t0)
-        atomic_write_text(d / "metrics.md", table_markdown(metrics))
-        atomic_write_text(d / "metrics.json", _json(metrics))
-        atomic_write_text(d / "DONE", time.strftime("%Y-%m-%dT%H:%M:%S%z") + "\n")
-        log.info("done: %d rounds%s, data RMS %.4g -> %.4g mm, volume %+.5f %%, %.1f s", len(history),
-                 " (converged)" if converged else "", metrics["fit"]["rms_initial"], metrics["fit"]["rms_final"],
-                 metrics["fit"]["volume_change_percent"], metrics["time_s"])
-        files += [d / n for n in ("config.resolved.yaml", "versions.json", "run.log", "metrics.jsonl", "checkpoint.pt",
-                                  "metrics.json", "metrics.md", "DONE")]
-        return RunResult(d, cfg, inp.host, fitted, inp.muscles, moved, metrics, history, converged, resumed_from, files)
+        r = _begin(cfg, run_dir, resume, runlog, t0)
+        errors = _rounds([r], None if callback is None else (lambda i, rec: callback(rec)))
+        if errors:
+            _failed(r, errors[0])
+            raise errors[0]
+        return _finish(r)
+    except KeyboardInterrupt:
+        if r is not None:
+            log.warning("interrupted after round %d; continue with --resume", _checkpoint_round(r.d))
+        raise
     finally:
         runlog.close()
+
+
+def _begin(cfg: RunConfig, run_dir, resume: bool, runlog: "_RunLog", t0: float) -> _Run:
+    """Everything before the rounds: inputs checked, the run directory chosen and started (or resumed)."""
+    inp = prepare(cfg)
+    d = _choose_run_dir(cfg, run_dir, resume)
+    fingerprint = json.dumps(json_safe(_fingerprint(cfg)), sort_keys=True)
+    params, history, converged, resumed_from = inp.host.params.detach().to("cpu", torch.float64).clone(), [], False, None
+    if resume and (d / "checkpoint.pt").exists():
+        ck = _load_checkpoint(d / "checkpoint.pt")
+        old, now = json.loads(ck["fingerprint"]), json.loads(fingerprint)
+        diff = sorted(k for k in set(old) | set(now) if old.get(k) != now.get(k))
+        if diff:
+            shown = "; ".join(f"{k}: {old.get(k)!r} in the run, {now.get(k)!r} now" for k in diff[:6])
+            raise ConfigError(f"--resume {d}: the config differs from the checkpointed run ({shown}); only "
+                              "fit.max_outer, name and output.* may change")
+        if ck["points_sha256"] != inp.digest:
+            raise ConfigError(f"--resume {d}: the data points differ from the checkpointed run's (scan file changed?)")
+        if ck["round"] > cfg.fit.max_outer:
+            raise ConfigError(f"--resume {d}: the checkpoint is at round {ck['round']}, beyond fit.max_outer="
+                              f"{cfg.fit.max_outer}")
+        params = ck["params"].to(torch.float64)
+        if params.shape != inp.host.params.shape:
+            raise ConfigError(f"--resume {d}: checkpoint parameters {tuple(params.shape)} do not fit the host "
+                              f"{tuple(inp.host.params.shape)}")
+        history, converged, resumed_from = list(ck["history"]), bool(ck["converged"]), int(ck["round"])
+    if not resume and d.exists():
+        shutil.rmtree(d)  # only a facemorph run dir with output.overwrite gets here (see _choose_run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    for stale in ("DONE", "FAILED", "metrics.json", "metrics.md"):
+        (d / stale).unlink(missing_ok=True)
+    runlog.open(d / "run.log")
+    from .io.atomic import atomic_write_text
+
+    log.info("%s run %s in %s (config %s)", "resuming" if resume else "starting", cfg.name, d, cfg.source)
+    if resumed_from is not None:
+        log.info("resuming after round %d%s", resumed_from, " (converged)" if converged else "")
+    atomic_write_text(d / "config.resolved.yaml", dump_config(cfg))
+    atomic_write_text(d / "versions.json", _json(package_versions()))
+    atomic_write_text(d / "metrics.jsonl", "".join(json.dumps(json_safe(h), allow_nan=False) + "\n" for h in history))
+    np.save(d / "scan_points.npy", inp.points.numpy())
+    if inp.transform is not None:
+        inp.transform.to_json(d / "transform.json")
+    log.info("model %s: %r; %d muscles %s", inp.model_source, inp.host, len(inp.muscles), list(inp.muscles))
+    log.info("data: %s, %d points", inp.scan_source, len(inp.points))
+    return _Run(cfg, inp, d, fingerprint, params, history, converged, resumed_from, t0)
+
+
+def _failed(r: _Run, exc: FitError) -> None:
+    from .io.atomic import atomic_write_text
+
+    atomic_write_text(r.d / "FAILED", f"{exc}\n")
+    log.error("fit failed: %s", exc)
+
+
+def _finish(r: _Run) -> RunResult:
+    """Everything after the rounds: transfer, outputs, figures, metrics and DONE (written last)."""
+    from .io.atomic import atomic_write_text
+
+    cfg, inp, d, params, history, converged = r.cfg, r.inp, r.d, r.params, r.history, r.converged
+    fitted = inp.host.with_params(params)
+    if inp.embedded is None:
+        moved = {}
+    elif cfg.transfer.method == "first_order":
+        moved = inp.embedded.transfer_first_order(fitted)
+    else:
+        moved = inp.embedded.transfer(fitted)
+    moved = {k: v.with_params(v.params.detach()) for k, v in moved.items()}
+    files = _write_outputs(cfg, inp, fitted, moved, d)
+    if cfg.output.figures:
+        files += _figures(cfg, inp, fitted, moved, history, d)
+    metrics = _metrics(cfg, inp, fitted, moved, history, converged, r.resumed_from, time.perf_counter() - r.t0)
+    atomic_write_text(d / "metrics.md", table_markdown(metrics))
+    atomic_write_text(d / "metrics.json", _json(metrics))
+    atomic_write_text(d / "DONE", time.strftime("%Y-%m-%dT%H:%M:%S%z") + "\n")
+    log.info("done: %d rounds%s, data RMS %.4g -> %.4g mm, volume %+.5f %%, %.1f s", len(history),
+             " (converged)" if converged else "", metrics["fit"]["rms_initial"], metrics["fit"]["rms_final"],
+             metrics["fit"]["volume_change_percent"], metrics["time_s"])
+    files += [d / n for n in ("config.resolved.yaml", "versions.json", "run.log", "metrics.jsonl", "checkpoint.pt",
+                              "metrics.json", "metrics.md", "DONE")]
+    return RunResult(d, cfg, inp.host, fitted, inp.muscles, moved, metrics, history, converged, r.resumed_from, files)
+
+
+def _batch_key(r: _Run) -> tuple:
+    """Runs that can share one batched fit: the same template, fit settings, device and precision."""
+    h = r.inp.host
+    digest = hashlib.sha256(h.params.detach().cpu().double().contiguous().numpy().tobytes()
+                            + h.dof_index.cpu().numpy().tobytes()).hexdigest()
+    return (digest, json.dumps(json_safe(dataclasses.asdict(r.cfg.fit)), sort_keys=True), str(r.inp.device),
+            str(r.inp.dtype))
+
+
+def run_many(
+    configs: Sequence[RunConfig | str | os.PathLike],
+    run_dirs: Sequence[str | os.PathLike],
+    *,
+    resume: bool | Sequence[bool] = False,
+    callback: Callable[[int, dict], None] | None = None,
+) -> list[RunResult | BaseException]:
+    """Several runs of one template, fitted as one batched problem (:func:`facemorph.fit.fit_surfaces`).
+
+    Each run is prepared, recorded and finished exactly as :func:`run` does it (its own run directory,
+    checkpoints after every round, metrics, DONE), but the ICP rounds of runs that share the template and
+    the ``fit`` section are computed together. A run whose inputs are bad, or whose fit fails, gets its
+    exception in its place (a failed fit also writes FAILED) and the others go on.
+
+    Args:
+        configs: one config per run (typically one template config with per-subject overrides).
+        run_dirs: the run directory of each.
+        resume: continue each run from its checkpoint (one flag for all, or one per run).
+        callback: ``callback(i, record)`` after run ``i``'s round is checkpointed.
+
+    Returns:
+        one :class:`RunResult` or exception per run, in order.
+    """
+    n = len(configs)
+    if len(run_dirs) != n:
+        raise ValueError(f"{len(run_dirs)} run directories for {n} configs")
+    flags = [resume] * n if isinstance(resume, bool) else list(resume)
+    results: list[RunResult | BaseException | None] = [None] * n
+    runs: dict[int, _Run] = {}
+    for i, (c, d) in enumerate(zip(configs, run_dirs)):
+        t0 = time.perf_counter()
+        runlog = _RunLog()
+        try:
+            cfg = c if isinstance(c, RunConfig) else load_config(c)
+            runs[i] = _begin(cfg, d, flags[i], runlog, t0)
+        except Exception as exc:  # noqa: BLE001 - one subject's failure is its result, not the batch's
+            results[i] = exc
+        finally:
+            runlog.close()
+    groups: dict[tuple, list[int]] = {}
+    for i, r in runs.items():
+        groups.setdefault(_batch_key(r), []).append(i)
+    for members in groups.values():
+        cb = None if callback is None else (lambda j, rec, members=members: callback(members[j], rec))
+        errors = _rounds([runs[i] for i in members], cb)
+        for j, exc in errors.items():
+            i = members[j]
+            runlog = _RunLog()
+            try:
+                runlog.open(runs[i].d / "run.log")
+                _failed(runs[i], exc)
+            finally:
+                runlog.close()
+            results[i] = exc
+    for i, r in runs.items():
+        if results[i] is not None:
+            continue
+        runlog = _RunLog()
+        try:
+            runlog.open(r.d / "run.log")
+            results[i] = _finish(r)
+        except Exception as exc:  # noqa: BLE001 - as above
+            results[i] = exc
+        finally:
+            runlog.close()
+    return results  # type: ignore[return-value]
 
 
 def _checkpoint_round(d: Path) -> int:

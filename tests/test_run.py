@@ -326,3 +326,30 @@ def test_registration_attach_pulls_model_landmarks_to_the_scan():
     torch.testing.assert_close(targets, torch.as_tensor(np.stack(list(model_lms.values()))), atol=1e-12, rtol=0)
     with pytest.raises(ConfigError, match="share no landmark"):
         _landmark_attachments(cfg, model, {"zz": np.zeros(3)}, None)
+
+
+def test_run_many_fits_subjects_as_one_batch_like_separate_runs(tmp_path):
+    """run_many: three subjects (sag, cheek, a scaled sag) fitted as one batched problem end where three
+    separate runs do; a subject with a missing scan file gets its error and the others finish."""
+    from facemorph.run import run_many
+
+    subjects = [["scan.synthetic.case=sag", "scan.synthetic.seed=1"],
+                ["scan.synthetic.case=cheek", "scan.synthetic.seed=2", "scan.synthetic.points=1200"],
+                ["scan.synthetic.seed=3", "scan.synthetic.scale=[1.04, 1.0, 0.97]"]]
+    cfgs = [load_config(DEMO, QUICK + ["fit.max_outer=2"] + o) for o in subjects]
+    bad = load_config(DEMO, ["model.shape=[6, 4, 1]", "output.figures=false", "scan.synthetic=null",
+                             f"scan.path={tmp_path / 'missing.ply'}", "registration.enabled=false"])
+    dirs = [tmp_path / f"b{i}" for i in range(4)]
+    seen = []
+    out = run_many(cfgs[:1] + [bad] + cfgs[1:], [dirs[0], dirs[3], dirs[1], dirs[2]],
+                   callback=lambda i, rec: seen.append((i, rec["round"])))
+    assert isinstance(out[1], Exception) and "missing.ply" in str(out[1])
+    done = [out[0], out[2], out[3]]
+    assert sorted(seen) == [(i, k) for i in (0, 2, 3) for k in (1, 2)]
+    for cfg, res, d in zip(cfgs, done, dirs[:3]):
+        assert (d / "DONE").exists() and (d / "metrics.json").exists()
+        alone = run(cfg, run_dir=tmp_path / f"alone_{d.name}")
+        torch.testing.assert_close(res.host.params, alone.host.params, atol=1e-6, rtol=0)
+        assert res.metrics["fit"]["rms_final"] == pytest.approx(alone.metrics["fit"]["rms_final"], rel=1e-7)
+        assert all(h.get("batch_size") == 3 for h in res.history)
+        assert "round 2/2" in (d / "run.log").read_text()
