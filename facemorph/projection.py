@@ -74,6 +74,24 @@ def _h4(t: Tensor, order: int) -> Tensor:
     return hermite.hermite_1d(t, order).reshape(*t.shape, 4)
 
 
+#: Monomial coefficients of the 4 cubic Hermite functions (a = 2 i + k) and their 1st/2nd/3rd derivatives:
+#: ``[1, t, t², t³] @ _HC[:, 4 j : 4 j + 4]`` is the j-th derivative (the same functions as :func:`hermite.hermite_1d`).
+_HC = torch.tensor([
+    # value                    d/dt                      d²/dt²                    d³/dt³
+    [1, 0, 0, 0,               0, 1, 0, 0,               -6, -4, 6, -2,            12, 6, -12, 6],
+    [0, 1, 0, 0,               -6, -4, 6, -2,            12, 6, -12, 6,            0, 0, 0, 0],
+    [-3, -2, 3, -1,            6, 3, -6, 3,              0, 0, 0, 0,               0, 0, 0, 0],
+    [2, 1, -2, 1,              0, 0, 0, 0,               0, 0, 0, 0,               0, 0, 0, 0],
+], dtype=torch.float64)
+
+
+def _h4_orders(t: Tensor, K: int) -> Tensor:
+    """The 4 cubic Hermite functions and their derivatives of orders 0..K−1 at ``t`` ``(m,)``: ``(m, K, 4)``,
+    as one product of the monomials with :data:`_HC`."""
+    P = torch.stack([torch.ones_like(t), t, t * t, t * t * t], -1)  # (m, 4)
+    return (P @ _HC[:, : 4 * K].to(t)).reshape(*t.shape, K, 4)
+
+
 def hermite_coefficients(mesh: HermiteMesh, params: Tensor | None = None) -> Tensor:
     """Per-element cubic Hermite coefficient tensors ``(..., E, 4, 4, 3)`` (2-D) or ``(..., E, 4, 4, 4, 3)``.
 
@@ -127,8 +145,8 @@ def _eval_face(Q: Tensor, uv: Tensor, order: int) -> Tensor:
     """
     m = Q.shape[0]
     K = order + 1
-    bu = torch.stack([_h4(uv[:, 0], j) for j in range(K)], 1)  # (m, K, 4)
-    bv = torch.stack([_h4(uv[:, 1], j) for j in range(K)], 2)  # (m, 4, K)
+    bu = _h4_orders(uv[:, 0], K)  # (m, K, 4)
+    bv = _h4_orders(uv[:, 1], K).transpose(1, 2)  # (m, 4, K)
     T = torch.bmm(Q, bv)  # (m, 4*3, K): Σ_b c[a, b, x] ψ_b
     R = torch.bmm(bu, T.reshape(m, 4, 3 * K))  # (m, K, 3*K)
     return R.reshape(m, K, 3, K).permute(0, 1, 3, 2)
@@ -142,7 +160,7 @@ def _face_blocks(Q: Tensor) -> Tensor:
 def _eval_cell(C: Tensor, xi: Tensor, jac: bool = True) -> tuple[Tensor, Tensor | None]:
     """Position ``(m, 3)`` and ∂x/∂ξ ``(m, 3, 3)`` of tricubic blocks ``C`` ``(m, 4, 4, 4, 3)`` at ``xi``."""
     K = 2 if jac else 1
-    B = [torch.stack([_h4(xi[:, d], j) for j in range(K)], 1) for d in range(3)]  # (m, K, 4)
+    B = [_h4_orders(xi[:, d], K) for d in range(3)]  # (m, K, 4)
     T = torch.einsum("mabcx,mkc->mabkx", C, B[2])
     T = torch.einsum("mabkx,mjb->majkx", T, B[1])
     R = torch.einsum("majkx,mia->mijkx", T, B[0])
