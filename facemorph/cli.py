@@ -7,9 +7,16 @@
     facemorph synthetic {sag,cheek} MESH -o POINTS.npy [--points N] [--noise MM]
     facemorph embed --host-ref A.exf --host-deformed B.exf SLAVE... -o OUTDIR
     facemorph register --scan S --scan-landmarks L --model M --model-landmarks LM -o T.json
+    facemorph batch CONFIG [key=value ...] [--dry-run] [-q | -v]
+    facemorph population make OUT [--subjects N] [--seed S] [--max-points M] [--corrupt ID ...]
+    facemorph population summarize BATCH_OUTPUT_DIR [-o DIR] [--modes K] [--no-figure]
 
 Exit codes: 0 success; 3 a fit that failed (diverged, inverted elements); 2 a usage error or bad input (a missing or malformed file, an inconsistent mesh,
 an unknown group: one line on stderr, the traceback only with ``--verbose``); 1 an internal failure.
+
+``facemorph batch`` (one run per subject of a manifest, :mod:`facemorph.batch`) exits with 0 when every subject
+is done; 4 partial (some done, some failed); 5 none done; 2 a bad batch config or manifest (nothing is run);
+130 interrupted by Ctrl-C or SIGTERM (the running subjects are marked interrupted; a rerun completes them).
 """
 
 from __future__ import annotations
@@ -218,6 +225,13 @@ def _cmd_fit(args) -> int:
     return cli_fit(args)
 
 
+def _cmd_batch(args) -> int:
+    """``facemorph batch``: one run per subject of a manifest, restartable (:mod:`facemorph.batch`)."""
+    from .batch import cli_batch
+
+    return cli_batch(args)
+
+
 def _cmd_embed(args) -> int:
     """``facemorph embed``: carry a host's deformation into slave meshes / point sets / triangle meshes."""
     import numpy as np
@@ -274,6 +288,25 @@ def _cmd_synthetic(args) -> int:
     out = write_points(case.points.numpy(), args.output)
     print(f"wrote {out}: {args.points} points of the '{args.case}' deformation of group '{args.group}', "
           f"noise {args.noise} mm")
+    return 0
+
+
+def _cmd_population(args) -> int:
+    """``facemorph population make|summarize``: a population of subject scans; a batch's population outputs."""
+    from . import population
+
+    if args.population_command == "make":
+        manifest = population.make_subjects(args.output, n=args.subjects, seed=args.seed,
+                                            max_points=None if args.max_points == 0 else args.max_points,
+                                            corrupt=tuple(args.corrupt or ()))
+        print(f"wrote {manifest} ({args.subjects} subjects; provenance in {manifest.parent / 'subjects.json'})")
+        return 0
+    s = population.summarize_batch(args.batch_dir, args.output, modes=args.modes, figure=not args.no_figure,
+                                   space=args.space)
+    ev = ", ".join(f"{100 * r:.1f}" for r in s["explained_variance_ratio"][:5]) or "none"
+    print(f"wrote {s['out_dir']}: {s['n']} subjects pooled" + (f", {len(s['failed'])} failed ({', '.join(sorted(s['failed']))})"
+          if s["failed"] else "") + f"; mean node spread {s['mean_spread_mm']:.4g} mm (max {s['max_spread_mm']:.4g}); "
+          f"{s['n_modes']} mode(s), explained variance % {ev}")
     return 0
 
 
@@ -376,6 +409,29 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("-q", "--quiet", action="store_true", help="no progress bar or table: print the run directory only")
     q.set_defaults(func=_cmd_fit)
 
+    q = sub.add_parser("batch", parents=[common], help="run a population batch: one fit per subject of a manifest",
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Fit the run config of CONFIG (a batch config, YAML: subjects, run, executor, workers,\n"
+                       "threads, scheduler, output, batched, population; see facemorph.batch) once per subject of its\n"
+                       "manifest (CSV id,scan[,landmarks][,run keys...], or YAML), on a local process pool or a Dask\n"
+                       "cluster. Overrides: batch keys (executor=dask workers=4 scheduler=tcp://HOST:PORT) and\n"
+                       "run.<dotted run key>=value for every subject (run.fit.max_outer=2).\n\n"
+                       "Writes OUTPUT/batch.json (the state: per subject status, input and output sha256, errors),\n"
+                       "batch.log, subjects/<id>/ (run directories; ERROR.json for a failure), summary.csv/.json and\n"
+                       "population/. A rerun skips the subjects that are done and intact and redoes the rest\n"
+                       "(failed, interrupted, changed inputs, tampered outputs); --dry-run says which and why.",
+                       epilog="exit codes:\n  0    every subject done\n  4    partial: some subjects done, some "
+                       "failed\n  5    no subject done\n  2    a bad batch config or manifest (nothing is run)\n"
+                       "  130  interrupted (Ctrl-C, SIGTERM): running subjects are marked interrupted; rerun to "
+                       "complete")
+    q.add_argument("config", help="batch config (.yaml)")
+    q.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="batch keys (executor, workers, threads, scheduler, output, ...) and run.<dotted key> overrides")
+    q.add_argument("--dry-run", action="store_true",
+                   help="check everything and list which subjects would run, resume or be skipped, and why")
+    q.add_argument("-q", "--quiet", action="store_true", help="no progress bar or report: print the batch directory only")
+    q.set_defaults(func=_cmd_batch)
+
     q = sub.add_parser("embed", parents=[common], help="carry a host's deformation into embedded meshes/points",
                        description="Embed each SLAVE in the reference host (material coordinates found once) and "
                        "transfer it to the deformed host: EX meshes (positions and all nodal derivatives), "
@@ -400,6 +456,33 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0, help="random seed")
     q.add_argument("--field", default="coordinates", help="coordinate field (default: coordinates)")
     q.set_defaults(func=_cmd_synthetic)
+
+    q = sub.add_parser("population", parents=[common], help="population of subject scans; population outputs of a batch",
+                       description="make: write a population of subject scans (real face geometry from menpo3d and "
+                       "MNE under known, documented deformations) with landmarks, subjects.json (provenance) and the "
+                       "manifest subjects.csv. summarize: recompute the population outputs (mean model, per-node "
+                       "spread, principal modes, overview figure) of a batch output folder from its subjects/*/ run "
+                       "directories that have a DONE file.")
+    pop = q.add_subparsers(dest="population_command", metavar="ACTION")
+    pop.required = True
+    r = pop.add_parser("make", parents=[common], help="write a population of subject scans and its manifest")
+    r.add_argument("output", metavar="OUT", help="output folder (sNN.ply, sNN.csv, subjects.json, subjects.csv)")
+    r.add_argument("--subjects", type=int, default=6, metavar="N", help="number of subjects (default 6)")
+    r.add_argument("--seed", type=int, default=0, help="random seed of the deformation parameters (default 0)")
+    r.add_argument("--max-points", type=int, default=20000, metavar="M",
+                   help="scans with more vertices become point clouds of M vertices (default 20000; 0: keep all)")
+    r.add_argument("--corrupt", nargs="+", metavar="ID", default=None,
+                   help="write these subjects' scans damaged (truncated PLY), for fault-tolerance tests")
+    r.set_defaults(func=_cmd_population)
+    r = pop.add_parser("summarize", parents=[common], help="population outputs of a batch output folder")
+    r.add_argument("batch_dir", metavar="BATCH_OUTPUT_DIR", help="a facemorph batch output folder (with subjects/)")
+    r.add_argument("-o", "--output", default=None, metavar="DIR",
+                   help="where to write (default: BATCH_OUTPUT_DIR/population)")
+    r.add_argument("--modes", type=int, default=3, help="modes written as meshes at mean +- 2 sigma (default 3)")
+    r.add_argument("--space", default="nodes", choices=["parameters", "nodes"],
+                   help="PCA of the node positions (default) or of every nodal parameter")
+    r.add_argument("--no-figure", action="store_true", help="skip overview.png")
+    r.set_defaults(func=_cmd_population)
     return p
 
 

@@ -122,7 +122,13 @@ def test_dotted_overrides_and_defaults():
     assert d.registration.options.icp is False and d.scan.synthetic.case == "sag"
 
 
-@pytest.mark.parametrize("name", sorted(p.name for p in CONFIGS.glob("*.yaml") if p.name != "base.yaml"))
+def _run_configs() -> list[str]:
+    """Shipped run configs: all but the shared base and batch configs (those have a subjects manifest)."""
+    return sorted(p.name for p in CONFIGS.glob("*.yaml")
+                  if p.name != "base.yaml" and "subjects" not in (yaml.safe_load(p.read_text()) or {}))
+
+
+@pytest.mark.parametrize("name", _run_configs())
 def test_shipped_configs_load(name):
     cfg = load_config(CONFIGS / name)
     assert cfg.name == Path(name).stem
