@@ -50,23 +50,24 @@ scaffoldfitter settings (``SF_SETTINGS``; chosen by the sweep ``--sweep`` reruns
 facemorph settings (``FM_OPTIONS``; anything not listed is the :class:`~facemorph.fit.FitOptions` default):
     ``exclude_boundary=False``: the data span the skin patch exactly, so points whose closest point is on its
     edge are real data (noise pushes them beyond); excluding them lost 21 points and 0.03 mm material RMS.
-    ``max_inner=300``: the default 100 stops L-BFGS before the deep surface, moved only by the volume term,
-    has followed the skin: the data RMS had converged (0.2020 mm) and the outer loop's test, which watches only
-    the data RMS, stopped, leaving material RMS 0.15 mm (0.18 with boundary exclusion); with 300: 0.028 mm.
-    ``tol=1e-3``: stop when the data RMS changes by < 0.1 % between ICP rounds; the default 1e-4 ran a third
-    round (+50 % time) that changed the data RMS by 0.00001 mm and the material RMS by 0.0003 mm.
-    Smaller smoothing (α = β = 1e-5) lowers the data RMS to 0.2013 mm but raises the material RMS to 0.066 mm:
-    below ``truth_data_rms`` a lower data RMS is noise fitted, so the defaults are kept.
+    ``tol=1e-3``: stop when the data RMS changes by < 0.1 % between ICP rounds (2 rounds here); the default
+    1e-4 runs a third round (+0.2 s) that changes the data RMS by 0.00001 mm. The defaults include
+    ``volume_smoothing=1e-5`` (the deep surface is free here and neither data nor the volume term fix its
+    sliding; scaffoldfitter's strain penalty acts over the volume likewise) and the dense Cholesky
+    preconditioner (840 unknowns), which together took the fit from ~620 to ~45 L-BFGS evaluations.
+    Smaller smoothing (α = β = 1e-6) lowers the data RMS from 0.20197 to 0.20131 mm (4 rounds: 0.20127) at
+    a material RMS of 0.039 mm instead of 0.028: below ``truth_data_rms`` a lower data RMS is noise fitted,
+    and 95 % of what the later rounds still gain comes from the ~19 points beyond the patch's edge, which
+    the mesh edge creeps towards; the defaults are kept.
 
-Measured here (2 shared cores, load ≈ 4, best of 2; CPU seconds are steadier than wall under that load):
-    facemorph 2.4 s wall / 2.3 s CPU (2 ICP rounds, 656 L-BFGS evaluations), data RMS 0.2020 mm, volume
-    +0.00002 %, material RMS 0.028 mm; scaffoldfitter (3 iterations) 9.5 s / 9.0 s, 0.2012 mm, −0.17 %,
-    0.099 mm; scaffoldfitter (1 iteration) 4.9 s / 3.2 s, 0.2013 mm, +0.10 %, 0.094 mm; truth_data_rms
-    0.2026 mm. Speedup 4.0× (CPU 4.0×) against 3 iterations, 2.1× (CPU 1.4×) against 1: the 20× goal is not
-    met. Where facemorph's time goes: an objective + gradient costs ≈ 2.4 ms CPU (data 0.5 ms, local volume
-    1.3 ms, mostly per-op overhead at 280 parameters) and L-BFGS needs ~300 of them per round, because the
-    deep surface is moved only by the volume term (ill-conditioned); each projection + data-term assembly
-    costs ≈ 0.2 s. Zinc's Newton solves each round in one step.
+Measured here (2 shared cores, load ≈ 2.4, best of 2, the same run for both):
+    facemorph 0.74 s wall / 0.73 s CPU (2 ICP rounds, 43 L-BFGS evaluations), data RMS 0.20197 mm, volume
+    −0.00003 %, material RMS 0.028 mm; scaffoldfitter (3 iterations) 8.8 s / 8.6 s, 0.20123 mm, −0.17 %,
+    0.099 mm; scaffoldfitter (1 iteration) 3.0 s / 2.9 s, 0.20129 mm, +0.10 %, 0.094 mm; truth_data_rms
+    0.2026 mm. Speedup 11.9× (CPU 11.8×) against 3 iterations, 4.1× against 1: the 20× goal is not met,
+    nor is an equal data RMS (0.0007 mm higher, below the noise floor). Where facemorph's time goes
+    (profile): 3 projections of the 5,000 points 0.21 s, 43 objective + gradient evaluations 0.11 s, the
+    two preconditioner factorizations 0.08 s, the rest (reading, set-up, checks) 0.1 s.
 """
 
 from __future__ import annotations
@@ -96,7 +97,7 @@ SF_SETTINGS = {
 }
 
 #: facemorph FitOptions passed explicitly (everything else is the default; reasons in the docstring).
-FM_OPTIONS = {"exclude_boundary": False, "max_inner": 300, "tol": 1e-3}
+FM_OPTIONS = {"exclude_boundary": False, "tol": 1e-3}
 
 
 # ---------------------------------------------------------------------------------------------- the problem

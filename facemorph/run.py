@@ -36,6 +36,11 @@ ICP stopping rule is fit_surface's (data RMS change below ``fit.tol``).
 Each round is one ``fit_surface`` call with ``max_outer=1`` started from the checkpointed parameters
 (``initial=``) while the original model stays the reference of the volume and smoothing terms, so a run of
 N rounds is ``fit_surface(max_outer=N)`` round by round (``tests/test_fit.py`` checks the equality).
+
+**Several subjects.** :func:`run_many` prepares, records and finishes each run exactly as :func:`run` does,
+but computes the rounds of the runs that share a template and a ``fit`` section together, as one batched
+problem (:func:`facemorph.fit.fit_surfaces`: one projection and one objective evaluation for all, each
+subject with its own line search); ``facemorph batch ... batched=B`` uses it.
 """
 
 from __future__ import annotations
