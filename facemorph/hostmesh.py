@@ -181,7 +181,7 @@ def host_derivatives(
     """
     if mesh.dim != 3:
         raise MeshError(f"a host mesh must be a volume (3-D) mesh, got dimension {mesh.dim}")
-    elements, xi = mesh._check_points(elements, xi)
+    elements, xi = mesh.check_points(elements, xi)
     if elements.dim() != 1:
         raise MeshError(f"host material points must be shared by the batch: elements (N,), got {tuple(elements.shape)}")
     X = mesh.element_dofs(params)  # (..., E, L, 3)

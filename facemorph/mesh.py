@@ -337,7 +337,7 @@ class HermiteMesh:
             sparse ``(N * M, P)``; ``A @ params`` (params ``(P, 3)``) equals ``evaluate(...).reshape(-1, 3)``.
             Build it once for fixed points (projections, Gauss points) and reuse it.
         """
-        elements, xi = self._check_points(elements, xi)
+        elements, xi = self.check_points(elements, xi)
         if elements.dim() != 1:
             raise MeshError("basis_matrix takes shared points (N,); build one per subject for batched points")
         derivs = [(0,) * self.dim] if derivs is None else [tuple(a) for a in derivs]
@@ -364,7 +364,13 @@ class HermiteMesh:
         return A.to_sparse_csr() if layout == torch.sparse_csr else A
 
     # ------------------------------------------------------------------ evaluation
-    def _check_points(self, elements: Tensor, xi: Tensor) -> tuple[Tensor, Tensor]:
+    def check_points(self, elements: Tensor, xi: Tensor) -> tuple[Tensor, Tensor]:
+        """Material points ``(elements (..., N), xi (..., N, dim))`` checked and converted: long indices in
+        range, ξ in the mesh's dtype and device.
+
+        Raises:
+            MeshError: non-integer or out-of-range elements, or shapes that do not match.
+        """
         elements = torch.as_tensor(elements, device=self.device)
         if elements.dtype not in (torch.int32, torch.int64):
             raise MeshError(f"element indices must be integers, got {elements.dtype}")
@@ -398,7 +404,7 @@ class HermiteMesh:
         Returns:
             ``(..., N, M, 3)`` (or ``(..., N, 3)`` when ``derivs`` is None).
         """
-        elements, xi = self._check_points(elements, xi)
+        elements, xi = self.check_points(elements, xi)
         u = self.params if params is None else params
         squeeze = derivs is None
         derivs = [(0,) * self.dim] if derivs is None else [tuple(a) for a in derivs]
