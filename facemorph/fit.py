@@ -158,33 +158,38 @@ def _weights(proj, opts: FitOptions, base: Tensor | None, normals: Tensor | None
     return w
 
 
+def _volume_jacobian_rows(ref: HermiteMesh, u: Tensor) -> Tensor:
+    """∂J/∂X_e ``(E, G, 3, L)`` at the 5-point Gauss points: ∂J/∂X[l, c] = Σ_i cof(∂x/∂ξ)[c, i] ∂B_l/∂ξ_i."""
+    dB, _ = ref._gauss_first(5)  # (G, 3, L)
+    Jm = gauss_dx_dxi(dB, ref.element_dofs(u))  # (E, G, 3, 3)
+    cof = torch.linalg.det(Jm)[..., None, None] * torch.linalg.inv(Jm).transpose(-1, -2)
+    return cof @ dB  # (E, G, 3, L): [c, l]
+
+
 def _volume_gauss_newton(ref: HermiteMesh, u0: Tensor, J0: Tensor, gw: Tensor, V0: Tensor, k_local: float, k_global: float) -> Tensor:
     """Element blocks ``(E, L, L)`` of the Gauss–Newton Hessian of the volume terms (coordinates averaged).
 
-    ∂J/∂X_e[l, c] = Σ_i cof(∂x/∂ξ)[c, i] ∂B_l/∂ξ_i at every Gauss point. The global term's coupling between
-    elements is dropped (only its element-local part is kept): this is a preconditioner, not the Hessian.
+    The global term's coupling between elements is dropped (only its element-local part is kept): this is a
+    preconditioner, not the Hessian. One batched matmul per element (the rows weighted by √c).
     """
-    dB, _ = ref._gauss_first(5)
-    Jm = gauss_dx_dxi(dB, ref.element_dofs(u0))  # (E, G, 3, 3)
-    cof = torch.linalg.det(Jm)[..., None, None] * torch.linalg.inv(Jm).transpose(-1, -2)
-    dJ = torch.einsum("egci,gil->eglc", cof, dB)  # (E, G, L, 3)
-    c_loc = k_local * gw / (J0 * V0)  # local term Σ_g k w_g (J_g − J0_g)² / (J0_g V0)
-    H = torch.einsum("eglc,egmc,eg->elm", dJ, dJ, c_loc) / 3
+    dJ = _volume_jacobian_rows(ref, u0)  # (E, G, 3, L)
+    E, G, _, L = dJ.shape
+    c_loc = 2 * k_local * gw / (J0 * V0) / 3  # local term Σ_g k w_g (J_g − J0_g)² / (J0_g V0), coordinates averaged
+    A = (dJ * c_loc.sqrt()[..., None, None]).reshape(E, G * 3, L)
+    H = A.transpose(1, 2) @ A
     if k_global:
-        gvec = (gw[None, :, None, None] * dJ).sum(1) / V0  # (E, L, 3)
-        H = H + k_global * torch.einsum("elc,emc->elm", gvec, gvec) / 3
-    return 2 * H
+        gvec = (gw[None, :, None, None] * dJ).sum(1) / V0  # (E, 3, L)
+        H = H + (2 * k_global / 3) * gvec.transpose(1, 2) @ gvec
+    return H
 
 
 def _volume_gauss_newton_full(ref: HermiteMesh, u: Tensor, J0: Tensor, gw: Tensor, V0: Tensor, k_local: float) -> Tensor:
     """Element blocks ``(E, L·3, L·3)`` of the local volume term's Gauss–Newton Hessian at ``u``, coordinates
     coupled (the incompressible motions, e.g. stretch in x with contraction in y, live in that coupling)."""
-    dB, _ = ref._gauss_first(5)
-    Jm = gauss_dx_dxi(dB, ref.element_dofs(u))  # (E, G, 3, 3)
-    cof = torch.linalg.det(Jm)[..., None, None] * torch.linalg.inv(Jm).transpose(-1, -2)
-    dJ = torch.einsum("egci,gil->eglc", cof, dB).flatten(-2)  # (E, G, L·3)
+    dJ = _volume_jacobian_rows(ref, u).transpose(-1, -2).flatten(-2)  # (E, G, L·3), rows (l, c)
     c_loc = 2 * k_local * gw / (J0 * V0)  # (E, G)
-    return (dJ * c_loc[..., None]).transpose(1, 2) @ dJ
+    A = dJ * c_loc.sqrt()[..., None]
+    return A.transpose(1, 2) @ A
 
 
 def _global_volume_gradient(ref: HermiteMesh, u: Tensor, gw: Tensor, V0: Tensor) -> Tensor:
@@ -579,10 +584,14 @@ def fit_surfaces(
         # checkpoint (initial=) takes exactly the steps an uninterrupted one does.
         set_preconditioner(data, u_round)
 
+        # One subject: evaluate without the batch dimension (the unbatched kernels are ~20 % faster).
+        quad1 = ElementQuadratic(quad.H[0], quad.b[0], quad.c[0]) if B == 1 else quad
+
         def fun(y: Tensor) -> tuple[Tensor, Tensor]:
             with torch.enable_grad():
                 yy = y.detach().requires_grad_(True)
-                f = objective(params_of(yy, u_round), quad)
+                u = params_of(yy, u_round)
+                f = objective(u[0], quad1)[None] if B == 1 else objective(u, quad)
                 (g,) = torch.autograd.grad(f.sum(), yy)
             return f.detach(), g
 

@@ -84,13 +84,13 @@ def lbfgs(
         alphas = []
         for j in range(min(k, m)):
             i = (k - 1 - j) % m
-            a = rho[:, i] * (S[:, i] * q).sum(-1)
-            q -= a[:, None] * Y[:, i]
+            a = rho[:, i] * torch.linalg.vecdot(S[:, i], q)
+            q.addcmul_(a[:, None], Y[:, i], value=-1)
             alphas.append((i, a))
         r = q if unit_gamma else gamma[:, None] * q
         for i, a in reversed(alphas):
-            bb = rho[:, i] * (Y[:, i] * r).sum(-1)
-            r += S[:, i] * (a - bb)[:, None]
+            bb = rho[:, i] * torch.linalg.vecdot(Y[:, i], r)
+            r.addcmul_(S[:, i], (a - bb)[:, None])
         d = -r
         gd = (g * d).sum(-1)
         bad = gd >= 0  # not a descent direction (should not happen): steepest descent, history dropped
