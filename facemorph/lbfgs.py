@@ -40,11 +40,16 @@ def lbfgs(
     history: int = 20,
     tol: float = 1e-10,
     c1: float = 1e-4,
+    c2: float = 0.9,
     max_backtracks: int = 30,
     active: Tensor | None = None,
     unit_gamma: bool = False,
 ) -> tuple[Tensor, LBFGSInfo]:
     """Minimise B independent objectives ``fun(x) -> (f (B,), ∇f (B, n))`` from ``x0`` ``(B, n)``.
+
+    Line search per subject: from the trial step (1; before the first curvature pair min(1, 1/‖g‖₁)),
+    expand ×4 while the Armijo condition holds and the slope is still steeper than ``c2`` × the initial
+    one, shrink by safeguarded cubic interpolation while it fails (non-finite values count as failures).
 
     A subject stops when the predicted remaining decrease ½‖g‖² (exact for an identity Hessian) or the last
     decrease falls below ``tol · |f|``, when its line search fails (no Armijo decrease in
@@ -100,32 +105,45 @@ def lbfgs(
             rho[bad] = 0
             gamma[bad] = 1
         d = d * act[:, None]
+        # Trial step: 1 (the L-BFGS model is scaled by γ), except before any curvature pair is stored, where
+        # the preconditioner may be far from the Hessian: min(1, 1/‖g‖₁), as torch.optim.LBFGS starts.
         t = torch.ones(B, dtype=dt, device=dev)
+        if k == 0:
+            t = torch.clamp(1 / g.abs().sum(-1).clamp_min(torch.finfo(dt).tiny), max=1.0)
         need = act.clone()
+        have = torch.zeros(B, dtype=torch.bool, device=dev)  # an Armijo point has been found
+        shrunk = torch.zeros(B, dtype=torch.bool, device=dev)
         x_new, f_new, g_new = x.clone(), f.clone(), g.clone()
         for _ls in range(max_backtracks):
             xt = torch.where(need[:, None], x + t[:, None] * d, x_new)
             ft, gt = fun(xt)
             evals += 1
             fin = torch.isfinite(ft) & torch.isfinite(gt).all(-1)
-            ok = need & fin & (ft <= f + c1 * t * gd)
-            x_new = torch.where(ok[:, None], xt, x_new)
-            f_new = torch.where(ok, ft, f_new)
-            g_new = torch.where(ok[:, None], gt, g_new)
-            need &= ~ok
+            armijo = need & fin & (ft <= f + c1 * t * gd)
+            better = armijo & (~have | (ft < f_new))
+            x_new = torch.where(better[:, None], xt, x_new)
+            f_new = torch.where(better, ft, f_new)
+            g_new = torch.where(better[:, None], gt, g_new)
+            have |= better
+            gdt = (torch.where(fin[:, None], gt, torch.zeros_like(gt)) * d).sum(-1)
+            # Expand while the slope is still steep (the curvature condition fails) and nothing was cut;
+            # shrink where no Armijo point has been found yet; otherwise the search is over.
+            expand = better & ~shrunk & (gdt < c2 * gd) & (t < 1e8)
+            shrink = need & ~armijo & ~have
+            need = expand | shrink
             if not bool(need.any()):
                 break
             # Shrink by the minimiser of the cubic through (0, f, f') and (t, f_t, f_t'), kept within
             # [0.01 t, 0.5 t] (halving where the values are not finite or the cubic has no minimum).
-            gdt = (torch.where(fin[:, None], gt, torch.zeros_like(gt)) * d).sum(-1)
             ftf = torch.where(fin, ft, f)
             d1 = gd + gdt - 3 * (f - ftf) / (-t)
             disc = d1 * d1 - gd * gdt
             d2 = disc.clamp_min(0).sqrt()
             tc = t - t * (gdt + d2 - d1) / (gdt - gd + 2 * d2)
             tc = torch.where(fin & (disc >= 0) & torch.isfinite(tc), tc, 0.5 * t)
-            t = torch.where(need, torch.minimum(torch.maximum(tc, 0.01 * t), 0.5 * t), t)
-        stalled = need  # no decrease found: at the limit of precision
+            t = torch.where(shrink, torch.minimum(torch.maximum(tc, 0.01 * t), 0.5 * t), torch.where(expand, 4 * t, t))
+            shrunk |= shrink
+        stalled = act & ~have  # no decrease found: at the limit of precision
         moved = act & ~stalled
         its += moved.long()
         s = x_new - x
