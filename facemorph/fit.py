@@ -247,11 +247,14 @@ def _full_preconditioner(
     if gvol is not None:
         g = gvol.reshape(-1)[plan["ff"]]
         Hf = Hf + g[:, None] * g[None, :]
-    d = torch.diagonal(Hf)
+    d = torch.diagonal(Hf)  # a view: the shifts below are added in place
     scale = d[d > 0].mean() if bool((d > 0).any()) else torch.tensor(1.0, dtype=dt, device=dev)
-    Hf = Hf + torch.diag(torch.where(d > 1e-12 * scale, torch.zeros_like(d), scale * torch.ones_like(d)))
+    d.add_(torch.where(d > 1e-12 * scale, torch.zeros_like(d), scale * torch.ones_like(d)))
+    added = 0.0
     for shift in (1e-12, 1e-9, 1e-6, 1e-3):
-        Lc, info = torch.linalg.cholesky_ex(Hf + shift * scale * torch.eye(n, dtype=dt, device=dev))
+        d.add_((shift - added) * scale)
+        added = shift
+        Lc, info = torch.linalg.cholesky_ex(Hf)
         if int(info) == 0:
             return {"U": Lc.transpose(0, 1).contiguous()}
     return None
