@@ -60,14 +60,14 @@ facemorph settings (``FM_OPTIONS``; anything not listed is the :class:`~facemorp
     and 95 % of what the later rounds still gain comes from the ~19 points beyond the patch's edge, which
     the mesh edge creeps towards; the defaults are kept.
 
-Measured here (2 shared cores, load ≈ 2.4, best of 2, the same run for both):
-    facemorph 0.74 s wall / 0.73 s CPU (2 ICP rounds, 43 L-BFGS evaluations), data RMS 0.20197 mm, volume
-    −0.00003 %, material RMS 0.028 mm; scaffoldfitter (3 iterations) 8.8 s / 8.6 s, 0.20123 mm, −0.17 %,
-    0.099 mm; scaffoldfitter (1 iteration) 3.0 s / 2.9 s, 0.20129 mm, +0.10 %, 0.094 mm; truth_data_rms
-    0.2026 mm. Speedup 11.9× (CPU 11.8×) against 3 iterations, 4.1× against 1: the 20× goal is not met,
-    nor is an equal data RMS (0.0007 mm higher, below the noise floor). Where facemorph's time goes
-    (profile): 3 projections of the 5,000 points 0.21 s, 43 objective + gradient evaluations 0.11 s, the
-    two preconditioner factorizations 0.08 s, the rest (reading, set-up, checks) 0.1 s.
+Measured here (2 cores, load ≈ 0.7, best of 2, the same run for both; docs/benchmarks.md):
+    facemorph 0.448 s wall / 0.448 s CPU (2 ICP rounds, 44 L-BFGS evaluations), data RMS 0.20197 mm, volume
+    −0.00002 %, material RMS 0.028 mm; scaffoldfitter (3 iterations) 8.48 s, 0.20123 mm, −0.17 %, 0.099 mm;
+    scaffoldfitter (1 iteration) 3.13 s, 0.20129 mm, +0.10 %, 0.094 mm; truth_data_rms 0.2026 mm. Speedup
+    18.9× against 3 iterations, 7.0× against 1: the 20× goal is not quite met, nor is an equal data RMS
+    (0.0007 mm higher, below the noise floor). Where facemorph's time goes (profile): 3 projections of the
+    5,000 points 0.16 s, 44 objective + gradient evaluations and L-BFGS 0.13 s, the two preconditioner
+    builds 0.06 s, the template's set-up 0.05 s.
 """
 
 from __future__ import annotations
