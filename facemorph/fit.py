@@ -537,11 +537,8 @@ def fit_surfaces(
     def objective(u: Tensor, quad: ElementQuadratic) -> Tensor:
         f = quad(ref, u)
         if opts.volume_global or opts.volume_local:
-            g, l, jmin = volume_terms(ref, u, J0, gw, V0, with_min=True)
+            g, l = volume_terms(ref, u, J0, gw, V0)
             f = f + opts.volume_global * g + opts.volume_local * l
-            # A trial point that folds an element (det J ≤ 0 at a Gauss point) is infinitely bad: the line
-            # search backs off instead of stepping through the fold into a lower penalty on the far side.
-            f = torch.where(jmin > 0, f, torch.full_like(f, math.inf))
         return f
 
     def terms(u: Tensor, data: ElementQuadratic) -> dict[str, Tensor]:
