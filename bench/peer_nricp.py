@@ -436,8 +436,9 @@ def compare(prob: Problem, variants: dict | None = None, nricp_variants: dict | 
         "initial": {k: initial[k] for k in ("data_rms", "data_p95", "data_rms_tri", "landmark_rms")},
     }
     # warm-up (untimed): torch's lazy imports on the first L-BFGS step
+    # (all the points: a fit to a sparse subset is ill-posed and may fold elements, which FitError reports)
     warm = FitOptions(**dict(FM_OPTIONS, max_outer=1, max_inner=2))
-    fit_surface(prob.case.host, torch.as_tensor(prob.points[:100]), warm)
+    fit_surface(prob.case.host, torch.as_tensor(prob.points), warm)
     for name, over in variants.items():
         fm, res = run_facemorph(prob, over)
         fm["options"] = {k: v for k, v in dict(FM_OPTIONS, **over).items()}

@@ -534,12 +534,14 @@ def fit_surfaces(
 
     smooth_u = smooth.unshifted(ref)
 
-    def objective(u: Tensor, quad: ElementQuadratic) -> Tensor:
+    def objective(u: Tensor, quad: ElementQuadratic, with_min: bool = False):
+        """F (and, with ``with_min``, the smallest J/J₀ at the Gauss points, or None without volume terms)."""
         f = quad(ref, u)
+        rmin = None
         if opts.volume_global or opts.volume_local:
-            g, l = volume_terms(ref, u, J0, gw, V0)
+            g, l, rmin = volume_terms(ref, u, J0, gw, V0, with_min=True)
             f = f + opts.volume_global * g + opts.volume_local * l
-        return f
+        return (f, rmin) if with_min else f
 
     def terms(u: Tensor, data: ElementQuadratic) -> dict[str, Tensor]:
         out = {"data": data(ref, u), "smoothing": smooth(ref, u)}
@@ -590,13 +592,18 @@ def fit_surfaces(
         # One subject: evaluate without the batch dimension (the unbatched kernels are ~20 % faster).
         quad1 = ElementQuadratic(quad.H[0], quad.b[0], quad.c[0]) if B == 1 else quad
 
-        def fun(y: Tensor) -> tuple[Tensor, Tensor]:
+        def fun(y: Tensor) -> tuple[Tensor, ...]:
             with torch.enable_grad():
                 yy = y.detach().requires_grad_(True)
                 u = params_of(yy, u_round)
-                f = objective(u[0], quad1)[None] if B == 1 else objective(u, quad)
+                if B == 1:
+                    f, feas = objective(u[0], quad1, with_min=True)
+                    f, feas = f[None], None if feas is None else feas[None]
+                else:
+                    f, feas = objective(u, quad, with_min=True)
                 (g,) = torch.autograd.grad(f.sum(), yy)
-            return f.detach(), g
+            # The smallest det J / J₀ at the Gauss points lets the line search refuse steps into folds.
+            return (f.detach(), g) if feas is None else (f.detach(), g, feas)
 
         y, info = lbfgs(fun, torch.zeros(B, nf * 3, dtype=dtype, device=dev), max_iter=opts.max_inner,
                         history=opts.history_size, tol=opts.inner_tol, active=active)

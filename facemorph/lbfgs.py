@@ -32,8 +32,13 @@ class LBFGSInfo:
     f: Tensor  # (B,)
 
 
+def _call(fun, x: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+    out = fun(x)
+    return (out[0], out[1], out[2] if len(out) > 2 else None)
+
+
 def lbfgs(
-    fun: Callable[[Tensor], tuple[Tensor, Tensor]],
+    fun: Callable[[Tensor], tuple[Tensor, ...]],
     x0: Tensor,
     *,
     max_iter: int = 100,
@@ -44,12 +49,20 @@ def lbfgs(
     max_backtracks: int = 30,
     active: Tensor | None = None,
     unit_gamma: bool = False,
+    margin: float = 0.05,
 ) -> tuple[Tensor, LBFGSInfo]:
     """Minimise B independent objectives ``fun(x) -> (f (B,), ∇f (B, n))`` from ``x0`` ``(B, n)``.
 
     Line search per subject: from the trial step (1; before the first curvature pair min(1, 1/‖g‖₁)),
-    expand ×4 while the Armijo condition holds and the slope is still steeper than ``c2`` × the initial
-    one, shrink by safeguarded cubic interpolation while it fails (non-finite values count as failures).
+    expand ×4 up to the unit step while the Armijo condition holds and the slope is still steeper than
+    ``c2`` × the initial one, shrink by safeguarded cubic interpolation while it fails (non-finite values
+    count as failures). Steps beyond the unit step are never tried: in the fit's preconditioned variables
+    that is the Gauss–Newton step, and longer ones can jump over the volume term into folded elements.
+
+    ``fun`` may also return a feasibility measure ``m (B,)`` (the fit: the smallest det J / J₀ at the Gauss
+    points). A trial with ``m ≤ 0`` is rejected like a failed one while the current point has ``m >
+    margin``: a step may not jump from a sound state into a folded one. Near the boundary (``m ≤ margin``)
+    crossing is allowed, so the search cannot stall against it.
 
     A subject stops when the predicted remaining decrease ½‖g‖² (exact for an identity Hessian) or the last
     decrease falls below ``tol · |f|``, when its line search fails (no Armijo decrease in
@@ -63,7 +76,7 @@ def lbfgs(
     B, n = x0.shape
     dev, dt = x0.device, x0.dtype
     x = x0.detach().clone()
-    f, g = fun(x)
+    f, g, feas = _call(fun, x)
     evals = 1
     act = torch.ones(B, dtype=torch.bool, device=dev) if active is None else active.clone().to(dev)
     conv = torch.zeros(B, dtype=torch.bool, device=dev)
@@ -114,21 +127,26 @@ def lbfgs(
         have = torch.zeros(B, dtype=torch.bool, device=dev)  # an Armijo point has been found
         shrunk = torch.zeros(B, dtype=torch.bool, device=dev)
         x_new, f_new, g_new = x.clone(), f.clone(), g.clone()
+        feas_new = feas
         for _ls in range(max_backtracks):
             xt = torch.where(need[:, None], x + t[:, None] * d, x_new)
-            ft, gt = fun(xt)
+            ft, gt, feas_t = _call(fun, xt)
             evals += 1
             fin = torch.isfinite(ft) & torch.isfinite(gt).all(-1)
+            if feas_t is not None:
+                fin &= (feas_t > 0) | (feas <= margin)
             armijo = need & fin & (ft <= f + c1 * t * gd)
             better = armijo & (~have | (ft < f_new))
             x_new = torch.where(better[:, None], xt, x_new)
             f_new = torch.where(better, ft, f_new)
             g_new = torch.where(better[:, None], gt, g_new)
+            if feas_t is not None:
+                feas_new = torch.where(better, feas_t, feas_new)
             have |= better
             gdt = (torch.where(fin[:, None], gt, torch.zeros_like(gt)) * d).sum(-1)
             # Expand while the slope is still steep (the curvature condition fails) and nothing was cut;
             # shrink where no Armijo point has been found yet; otherwise the search is over.
-            expand = better & ~shrunk & (gdt < c2 * gd) & (t < 1e8)
+            expand = better & ~shrunk & (gdt < c2 * gd) & (t < 1.0)
             shrink = need & ~armijo & ~have
             need = expand | shrink
             if not bool(need.any()):
@@ -141,7 +159,7 @@ def lbfgs(
             d2 = disc.clamp_min(0).sqrt()
             tc = t - t * (gdt + d2 - d1) / (gdt - gd + 2 * d2)
             tc = torch.where(fin & (disc >= 0) & torch.isfinite(tc), tc, 0.5 * t)
-            t = torch.where(shrink, torch.minimum(torch.maximum(tc, 0.01 * t), 0.5 * t), torch.where(expand, 4 * t, t))
+            t = torch.where(shrink, torch.minimum(torch.maximum(tc, 0.01 * t), 0.5 * t), torch.where(expand, torch.clamp(4 * t, max=1.0), t))
             shrunk |= shrink
         stalled = act & ~have  # no decrease found: at the limit of precision
         moved = act & ~stalled
@@ -159,6 +177,8 @@ def lbfgs(
         k += 1
         decrease = f - f_new
         x, f, g = x_new, f_new, g_new
+        if feas is not None:
+            feas = torch.where(moved, feas_new, feas)
         done = moved & (small(f, g) | (decrease <= 1e-3 * tol * f.abs()))
         conv |= done
         act &= ~(done | stalled)

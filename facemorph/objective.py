@@ -305,12 +305,18 @@ def _gauss_jacobians(mesh: HermiteMesh, u: Tensor, order: int) -> tuple[Tensor, 
     return det3(gauss_dx_dxi(dB, mesh.element_dofs(u))), w  # (..., E, G)
 
 
-def volume_terms(mesh: HermiteMesh, u: Tensor, J0: Tensor, w: Tensor, V0: Tensor, order: int = 5) -> tuple[Tensor, Tensor]:
-    """Both volume penalties at once: global ((V − V₀)/V₀)² and local ∫(J/J₀ − 1)² dV₀ / V₀ (dimensionless)."""
+def volume_terms(
+    mesh: HermiteMesh, u: Tensor, J0: Tensor, w: Tensor, V0: Tensor, order: int = 5, with_min: bool = False
+) -> tuple[Tensor, ...]:
+    """Both volume penalties at once: global ((V − V₀)/V₀)² and local ∫(J/J₀ − 1)² dV₀ / V₀ (dimensionless);
+    with ``with_min`` also the smallest J/J₀ at the Gauss points ``(...)`` (detached; ≤ 0: folded)."""
     J, _ = _gauss_jacobians(mesh, u, order)
     V = (J * w).sum((-1, -2))
+    r = J / J0
     glob = ((V - V0) / V0) ** 2
-    loc = (((J / J0 - 1) ** 2) * J0 * w).sum((-1, -2)) / V0
+    loc = (((r - 1) ** 2) * J0 * w).sum((-1, -2)) / V0
+    if with_min:
+        return glob, loc, r.detach().flatten(-2).amin(-1)
     return glob, loc
 
 
