@@ -216,3 +216,18 @@ def test_batched_lbfgs_line_searches_are_per_subject():
         assert torch.allclose(x[k], xs[0], atol=1e-12, rtol=1e-10)
         assert int(info.iterations[k]) == int(inf1.iterations[0])
         assert torch.allclose(x[k], torch.linalg.solve(A[k], bvec[k]), atol=1e-8, rtol=1e-8)
+
+
+def test_lbfgs_refuses_a_jump_into_a_fold_but_not_a_crossing_at_its_edge():
+    """A trial beyond the feasibility boundary (m ≤ 0) is refused from a sound point (m > 0.05) and allowed
+    from near the boundary, so the search neither jumps into a fold nor stalls in front of one."""
+    from facemorph.lbfgs import lbfgs
+
+    def fun(x):
+        return ((x - 3) ** 2).sum(-1), 2 * (x - 3), 1 - x[:, 0] / 2  # m ≤ 0 beyond x = 2
+
+    x0 = torch.zeros(1, 1, dtype=torch.float64)
+    one, _ = lbfgs(fun, x0, max_iter=1)
+    assert 0 < float(one) < 2  # the unit step (to x = 6) was refused
+    many, info = lbfgs(fun, x0, max_iter=50, tol=1e-20)
+    assert float(many) == pytest.approx(3.0, abs=1e-8) and int(info.iterations[0]) > 1
