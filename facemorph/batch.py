@@ -101,6 +101,7 @@ import yaml
 from .config import ConfigError, apply_overrides, parse_overrides
 from .errors import FileFormatError, MissingDependencyError
 from .io.atomic import atomic_write_text, json_safe
+from .runconfig import _expand, _expand_value
 
 __all__ = [
     "BatchConfig",
@@ -235,11 +236,6 @@ def _read_yaml(path: Path, what: str) -> Any:
         raise FileFormatError(path, None, str(exc)) from None
 
 
-def _expand(p: str, base: Path | None) -> str:
-    q = Path(os.path.expandvars(os.path.expanduser(p)))
-    if not q.is_absolute():
-        q = (base or Path.cwd()) / q
-    return os.path.normpath(str(q))
 
 
 def _unknown_key(key: str, known: Sequence[str], where: str, what: str = "key") -> ConfigError:
@@ -427,12 +423,7 @@ def _resolve_override_paths(ov: Mapping[str, Any], base: Path) -> dict[str, Any]
             continue
         if key == "registration.model_landmarks" and v in _LANDMARK_WORDS:
             continue
-        if isinstance(v, str):
-            out[key] = _expand(v, base)
-        elif isinstance(v, list):
-            out[key] = [_expand(x, base) if isinstance(x, str) else x for x in v]
-        elif isinstance(v, Mapping):
-            out[key] = {k: _expand(x, base) if isinstance(x, str) else x for k, x in v.items()}
+        out[key] = _expand_value(v, base)
     return out
 
 
@@ -1044,7 +1035,19 @@ def _run_group(task: dict) -> list[dict]:
 _THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
-class _LocalExecutor:
+class _Executor:
+    """What the batch needs of an executor besides submit/stop/close: futures' state and results."""
+
+    @staticmethod
+    def done(fut) -> bool:
+        return fut.done()
+
+    @staticmethod
+    def result(fut):
+        return fut.result()
+
+
+class _LocalExecutor(_Executor):
     """A 'spawn' process pool with ``workers`` processes, each with ``threads`` threads (torch, OpenMP, BLAS)."""
 
     def __init__(self, workers: int, threads: int) -> None:
@@ -1077,14 +1080,6 @@ class _LocalExecutor:
                 else:
                     os.environ[k] = v
 
-    @staticmethod
-    def done(fut) -> bool:
-        return fut.done()
-
-    @staticmethod
-    def result(fut):
-        return fut.result()
-
     def stop(self, futures: Iterable) -> None:
         for f in futures:
             f.cancel()
@@ -1100,7 +1095,7 @@ class _LocalExecutor:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-class _DaskExecutor:
+class _DaskExecutor(_Executor):
     """``distributed.Client(scheduler)``, or a LocalCluster of ``workers`` processes started for the batch."""
 
     def __init__(self, workers: int, threads: int, scheduler: str | None, where: str) -> None:
@@ -1130,14 +1125,6 @@ class _DaskExecutor:
     def submit(self, task: dict):
         ids = "-".join(s["id"] for s in task["subjects"])[:80]
         return self.client.submit(_run_group, task, key=f"facemorph-batch-{ids}-{secrets.token_hex(4)}", pure=False)
-
-    @staticmethod
-    def done(fut) -> bool:
-        return fut.done()
-
-    @staticmethod
-    def result(fut):
-        return fut.result()
 
     def stop(self, futures: Iterable) -> None:
         futures = list(futures)

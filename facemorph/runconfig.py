@@ -481,6 +481,18 @@ def _expand(p: str, base: Path | None) -> str:
     return str(Path(os.path.normpath(q)))
 
 
+def _expand_value(v: Any, base: Path | None) -> Any:
+    """A path value resolved against ``base``: a string, each string of a list, or each string value of a
+    mapping; anything else unchanged (left for the type check)."""
+    if isinstance(v, str):
+        return _expand(v, base)
+    if isinstance(v, list):
+        return [_expand(x, base) if isinstance(x, str) else x for x in v]
+    if isinstance(v, Mapping):
+        return {k: _expand(x, base) if isinstance(x, str) else x for k, x in v.items()}
+    return v
+
+
 def _resolve_paths(d: dict, base: Path | None) -> dict:
     """Resolve the input path keys of one layer (a file's content or the overrides) against ``base``;
     ``output.dir`` against the working directory. Values of the wrong type are left for the type check."""
@@ -493,15 +505,13 @@ def _resolve_paths(d: dict, base: Path | None) -> dict:
         if leaf.endswith(".*"):
             inner = node.get(leaf[:-2])
             if isinstance(inner, dict):
-                node[leaf[:-2]] = {k: _expand(v, base) if isinstance(v, str) else v for k, v in inner.items()}
+                node[leaf[:-2]] = _expand_value(inner, base)
             continue
         v = node.get(leaf)
         if key == "registration.model_landmarks" and v in _LANDMARK_WORDS:
             continue
-        if isinstance(v, str):
-            node[leaf] = _expand(v, base)
-        elif isinstance(v, list):
-            node[leaf] = [_expand(x, base) if isinstance(x, str) else x for x in v]
+        if isinstance(v, (str, list)):
+            node[leaf] = _expand_value(v, base)
     output = out.get("output")
     if isinstance(output, dict) and isinstance(output.get("dir"), str):
         output["dir"] = _expand(output["dir"], None)
