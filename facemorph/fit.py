@@ -36,7 +36,6 @@ from .objective import (
 __all__ = ["FitOptions", "FitResult", "FitError", "fit_surface", "fit_surfaces", "projection_metrics", "free_rows"]
 
 log = logging.getLogger(__name__)
-_TRACE = []
 
 
 class FitError(FacemorphError, RuntimeError):
@@ -130,8 +129,9 @@ def free_rows(mesh: HermiteMesh, fixed: Sequence[str]) -> np.ndarray:
 
 
 def projection_metrics(proj, weights: Tensor | None = None) -> dict:
-    """RMS / max / mean of projection distances over the points used (weight > 0)."""
-    d = proj.distance
+    """RMS / max / mean of projection distances over the points used (weight > 0); ``proj`` is a
+    :class:`~facemorph.projection.Projection` or its ``distance`` tensor."""
+    d = proj if isinstance(proj, Tensor) else proj.distance
     use = torch.ones_like(d, dtype=torch.bool) if weights is None else weights > 0
     du = d[use]
     if du.numel() == 0:
@@ -490,9 +490,9 @@ def fit_surfaces(
     plan = _full_plan(ref, free) if use_full else None
     pre: dict[str, Tensor] = {}
 
-    def one_preconditioner(quads: list[ElementQuadratic], u: Tensor) -> dict[str, Tensor]:
+    def one_preconditioner(quads: list[ElementQuadratic], u: Tensor, node: bool = False) -> dict[str, Tensor]:
         Hq = sum(2 * q.scale * q.H for q in quads)  # (E, L, L): the Hessian of s·tr(XᵀHX) is 2sH
-        if use_full:
+        if use_full and not node:
             Hv = _volume_gauss_newton_full(ref, u, J0, gw, V0, opts.volume_local) if opts.volume_local else None
             gv = _global_volume_gradient(ref, u, gw, V0) * math.sqrt(2 * opts.volume_global) if opts.volume_global else None
             full = _full_preconditioner(ref, plan, Hq, Hv, gv)
@@ -505,19 +505,20 @@ def fit_surfaces(
         return _node_block_preconditioner(ref, free, H)
 
     def set_preconditioner(data: ElementQuadratic, u: Tensor) -> None:
-        parts = []
+        quads = []
         for b in range(B):
-            quads = [ElementQuadratic(data.H[b], data.b[b], data.c[b]), smooth]
+            qb = [ElementQuadratic(data.H[b], data.b[b], data.c[b]), smooth]
             if attach is not None:
-                quads.append(ElementQuadratic(attach.H[b], attach.b[b], attach.c[b]))
-            parts.append(one_preconditioner(quads, u[b]))
+                qb.append(ElementQuadratic(attach.H[b], attach.b[b], attach.c[b]))
+            quads.append(qb)
+        parts = [one_preconditioner(quads[b], u[b]) for b in range(B)]
+        if any("U" in p_ for p_ in parts) and not all("U" in p_ for p_ in parts):
+            # a subject fell back to node blocks: node blocks for all (one kind per batched solve)
+            parts = [p_ if "S" in p_ else one_preconditioner(quads[b], u[b], node=True) for b, p_ in enumerate(parts)]
         pre.clear()
-        if all("U" in p_ for p_ in parts):
+        if "U" in parts[0]:
             pre["U"] = torch.stack([p_["U"] for p_ in parts])
         else:
-            for p_ in parts:
-                if "U" in p_:  # a mixed batch (one subject fell back): node blocks for all
-                    raise FitError("full preconditioner failed for some subjects only; use preconditioner=node")
             pre.update(S=torch.stack([p_["S"] for p_ in parts]), slot=parts[0]["slot"], n_slots=parts[0]["n_slots"])
 
     nf = len(free)
@@ -558,7 +559,7 @@ def fit_surfaces(
         with torch.no_grad():
             p = project_to_faces(ref.with_params(u), pts, faces=faces, resolution=opts.resolution)
         wt = _weights(p, opts, base_w, nrm)
-        return p, wt, [projection_metrics(_row(p, b), wt[b]) for b in range(B)]
+        return p, wt, [projection_metrics(p.distance[b], wt[b]) for b in range(B)]
 
     def who(b: int) -> str:
         return f"subject {b}: " if B > 1 else ""
@@ -702,9 +703,3 @@ def fit_surfaces(
         results[b] = FitResult(ref.with_params(u_round[b].clone()), metrics, h, opts)
     return results  # type: ignore[return-value]
 
-
-def _row(p, b: int):
-    """Subject ``b`` of a batched projection (only the fields :func:`projection_metrics` reads)."""
-    from types import SimpleNamespace
-
-    return SimpleNamespace(distance=p.distance[b])

@@ -48,7 +48,6 @@ def lbfgs(
     c2: float = 0.9,
     max_backtracks: int = 30,
     active: Tensor | None = None,
-    unit_gamma: bool = False,
     margin: float = 0.05,
 ) -> tuple[Tensor, LBFGSInfo]:
     """Minimise B independent objectives ``fun(x) -> (f (B,), ∇f (B, n))`` from ``x0`` ``(B, n)``.
@@ -105,7 +104,7 @@ def lbfgs(
             a = rho[:, i] * torch.linalg.vecdot(S[:, i], q)
             q.addcmul_(a[:, None], Y[:, i], value=-1)
             alphas.append((i, a))
-        r = q if unit_gamma else gamma[:, None] * q
+        r = gamma[:, None] * q
         for i, a in reversed(alphas):
             bb = rho[:, i] * torch.linalg.vecdot(Y[:, i], r)
             r.addcmul_(S[:, i], (a - bb)[:, None])
