@@ -2,9 +2,11 @@
 
 Each outer iteration projects the data onto the current fitting surface (fixed during the inner solve),
 re-weights them (boundary, cut-off, normals, robust loss), and assembles the data term's element blocks;
-the inner solve minimises data + smoothing + volume + attachment terms with ``torch.optim.LBFGS`` (strong
-Wolfe line search) through autograd. Divergence (non-finite values, an objective that explodes) and
-inverted elements are detected and raised as :class:`FitError`, never returned as a result.
+the inner solve minimises data + smoothing + volume + attachment terms by L-BFGS through autograd, on
+preconditioned variables (:mod:`facemorph.lbfgs`: one history and line search per subject, so that
+:func:`fit_surfaces` can fit several subjects as one batched problem). Divergence (non-finite values, an
+objective that explodes) and inverted elements are detected and raised as :class:`FitError`, never
+returned as a result (in a batch, returned in the failing subject's place).
 
 This module imports torch and numpy only.
 """
