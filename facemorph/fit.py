@@ -78,6 +78,8 @@ class FitOptions:
     robust: str = "none"  # none | huber | cauchy | tukey (IRLS in the outer loop)
     robust_scale: float = 1.0  # mm
     exclude_boundary: bool = True  # ignore points whose closest point is on the group's boundary
+    sliding: float = 1.0  # weight of a residual's tangential part (1: point-to-point; < 1: the surface may
+    # slide along itself between re-projections; points on a free edge slide only along the edge): see _metric
     resolution: int = 8  # projection seed tessellation per face
     history_size: int = 20
     divergence_factor: float = 1e3  # objective above this × its initial value means divergence
@@ -91,6 +93,8 @@ class FitOptions:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.max_outer < 1 or self.max_inner < 1:
             raise ValueError("max_outer and max_inner must be >= 1")
+        if not 0.0 <= self.sliding <= 1.0:
+            raise ValueError(f"sliding must be in [0, 1], got {self.sliding}")
         if self.preconditioner not in ("auto", "full", "node"):
             raise ValueError(f"preconditioner must be auto, full or node, got {self.preconditioner!r}")
 
@@ -160,6 +164,25 @@ def _weights(proj, opts: FitOptions, base: Tensor | None, normals: Tensor | None
     return w
 
 
+def _metric(proj, sliding: float) -> Tensor:
+    """Per-point residual metrics ``G`` ``(..., N, 3, 3)`` of the sliding data term, ``rᵀ G r`` with
+    ``r = x(e, ξ) − p``.
+
+    Inside the group ``G = n nᵀ + s² (I − n nᵀ)``: the residual's part along the surface normal ``n`` counts
+    fully and its tangential part with weight ``s²``. A point-to-point term (``s = 1``) anchors each point to
+    the material point it projected to, which resists the surface's sliding along itself until the next
+    re-projection: ICP then creeps over many rounds (a mesh edge growing towards data beyond it moves a
+    fraction of the way per round). Points beyond a free edge (closest point on it) keep their full
+    residual across the edge and slide only along it, ``G = I − (1 − s²) t tᵀ``; at a corner ``G = I``.
+    """
+    n, t = proj.normal, proj.edge_tangent
+    eye = torch.eye(3, dtype=n.dtype, device=n.device)
+    s2 = sliding * sliding
+    inside = s2 * eye + (1 - s2) * n[..., :, None] * n[..., None, :]
+    edge = eye - (1 - s2) * t[..., :, None] * t[..., None, :]
+    return torch.where(proj.on_boundary[..., None, None], edge, inside)
+
+
 def _volume_jacobian_rows(ref: HermiteMesh, u: Tensor) -> Tensor:
     """∂J/∂X_e ``(E, G, 3, L)`` at the 5-point Gauss points: ∂J/∂X[l, c] = Σ_i cof(∂x/∂ξ)[c, i] ∂B_l/∂ξ_i."""
     dB, _ = ref._gauss_first(5)  # (G, 3, L)
@@ -203,27 +226,39 @@ def _global_volume_gradient(ref: HermiteMesh, u: Tensor, gw: Tensor, V0: Tensor)
 
 
 def _full_plan(ref: HermiteMesh, free: Tensor) -> dict[str, Tensor]:
-    """Where each entry of the element blocks ``(E, L·3, L·3)`` lands in the dense Hessian of the free
-    unknowns (3 per free parameter row, row-major like ``u[free]``): fixed by the mesh, built once per fit."""
+    """Where each local pair (l, m) of the element blocks lands in the dense matrix over the free rows: fixed
+    by the mesh, built once per fit. A pair's 3 × 3 coordinate block then goes to rows ``3·r + c`` (``r``
+    the free row's position, ``c`` the coordinate: row-major like ``u[free]``)."""
     E, L, J = ref.dof_index.shape
     dev = ref.device
-    pos = torch.full((3 * ref.n_params,), -1, dtype=torch.long, device=dev)
-    ff = (3 * free[:, None] + torch.arange(3, device=dev)).reshape(-1)
-    pos[ff] = torch.arange(len(ff), device=dev)
-    rows = (3 * ref.dof_index[:, :, :, None] + torch.arange(3, device=dev)).permute(0, 1, 3, 2).reshape(E, 3 * L, J)
-    coef = ref.dof_coef[:, :, None, :].expand(E, L, 3, J).reshape(E, 3 * L, J)
-    n = len(ff)
+    nf = len(free)
+    pos = torch.full((ref.n_params,), -1, dtype=torch.long, device=dev)
+    pos[free] = torch.arange(nf, device=dev)
+    prow = pos[ref.dof_index]  # (E, L, J)
+    flat = torch.arange(E * L * L, device=dev).reshape(E, L, L)
     src, dst, val = [], [], []
-    flat = torch.arange(E * 9 * L * L, device=dev).reshape(E, 3 * L, 3 * L)
     for j in range(J):
         for k in range(J):
-            c = coef[:, :, j, None] * coef[:, None, :, k]
-            pr, pc = pos[rows[:, :, j]][:, :, None], pos[rows[:, :, k]][:, None, :]
+            c = ref.dof_coef[:, :, j, None] * ref.dof_coef[:, None, :, k]
+            pr, pc = prow[:, :, j, None], prow[:, None, :, k]
             keep = (c != 0) & (pr >= 0) & (pc >= 0)
             src.append(flat[keep])
-            dst.append((pr * n + pc).expand_as(keep)[keep])
+            dst.append((pr * nf + pc).expand_as(keep)[keep])
             val.append(c[keep])
-    return {"src": torch.cat(src), "dst": torch.cat(dst), "coef": torch.cat(val), "n": torch.tensor(n), "ff": ff}
+    ff = (3 * free[:, None] + torch.arange(3, device=dev)).reshape(-1)
+    return {"src": torch.cat(src), "dst": torch.cat(dst), "coef": torch.cat(val), "nf": torch.tensor(nf), "ff": ff}
+
+
+def _dense(plan: dict[str, Tensor], blk: Tensor) -> Tensor:
+    """The dense ``(3·nf, 3·nf)`` matrix of element blocks ``(E, L·3, L·3)`` (rows ``(l, c)``) over the free
+    unknowns: each local pair's 3 × 3 block scattered once (:func:`_full_plan`)."""
+    E, W, _ = blk.shape
+    L = W // 3
+    nf = int(plan["nf"])
+    pairs = blk.reshape(E, L, 3, L, 3).permute(0, 1, 3, 2, 4).reshape(E * L * L, 9)
+    D = torch.zeros(nf * nf, 9, dtype=blk.dtype, device=blk.device)
+    D.index_add_(0, plan["dst"], pairs[plan["src"]] * plan["coef"][:, None])
+    return D.reshape(nf, nf, 3, 3).permute(0, 2, 1, 3).reshape(3 * nf, 3 * nf)
 
 
 def _full_preconditioner(
@@ -231,21 +266,21 @@ def _full_preconditioner(
 ) -> dict[str, Tensor] | None:
     """Dense Cholesky factor of the Hessian approximation over every free scalar unknown (3 per free row).
 
-    ``Hq`` ``(E, L, L)`` are the quadratic terms' Hessian blocks (the same for each coordinate), ``Hv``
-    ``(E, L·3, L·3)`` the volume term's Gauss–Newton blocks, ``gvol`` ``(P, 3)`` the scaled global volume
-    gradient (a rank-one term); ``plan`` from :func:`_full_plan`. Returns ``U = Lᵀ`` (upper) with
-    ``L Lᵀ = H``: the change of variables y = U Δu makes the inner problem's Hessian close to the identity.
+    ``Hq`` ``(E, L, L)`` are the quadratic terms' Hessian blocks (the same for each coordinate; or coupled
+    blocks ``(E, L·3, L·3)``, rows ``(l, c)``), ``Hv`` ``(E, L·3, L·3)`` the volume term's Gauss–Newton
+    blocks, ``gvol`` ``(P, 3)`` the scaled global volume gradient (a rank-one term); ``plan`` from
+    :func:`_full_plan`. Returns ``U = Lᵀ`` (upper) with ``L Lᵀ = H``: the change of variables y = U Δu makes
+    the inner problem's Hessian close to the identity; and ``Hq``, the quadratic terms' exact dense Hessian
+    ``(n, n)`` (the inner solve evaluates them with it: one matrix-vector product per evaluation).
     ``None`` if the matrix is not positive definite even with a diagonal shift (the caller falls back to
     node blocks).
     """
-    E, L, _ = Hq.shape
+    E, L = ref.dof_index.shape[:2]
     dev, dt = Hq.device, Hq.dtype
-    n = int(plan["n"])
-    blk = (Hq[:, :, None, :, None] * torch.eye(3, dtype=dt, device=dev)[None, None, :, None, :]).reshape(E, 3 * L, 3 * L)
-    if Hv is not None:
-        blk = blk + Hv
-    Hf = torch.zeros(n * n, dtype=dt, device=dev).index_add_(0, plan["dst"], blk.reshape(-1)[plan["src"]] * plan["coef"])
-    Hf = Hf.reshape(n, n)
+    if Hq.shape[-1] != 3 * L:
+        Hq = (Hq[:, :, None, :, None] * torch.eye(3, dtype=dt, device=dev)[None, None, :, None, :]).reshape(E, 3 * L, 3 * L)
+    Hq_dense = _dense(plan, Hq)
+    Hf = Hq_dense + _dense(plan, Hv) if Hv is not None else Hq_dense.clone()
     if gvol is not None:
         g = gvol.reshape(-1)[plan["ff"]]
         Hf = Hf + g[:, None] * g[None, :]
@@ -258,7 +293,7 @@ def _full_preconditioner(
         added = shift
         Lc, info = torch.linalg.cholesky_ex(Hf)
         if int(info) == 0:
-            return {"U": Lc.transpose(0, 1).contiguous()}
+            return {"U": Lc.transpose(0, 1).contiguous(), "Hq": Hq_dense}
     return None
 
 
@@ -493,15 +528,17 @@ def fit_surfaces(
     pre: dict[str, Tensor] = {}
 
     def one_preconditioner(quads: list[ElementQuadratic], u: Tensor, node: bool = False) -> dict[str, Tensor]:
-        Hq = sum(2 * q.scale * q.H for q in quads)  # (E, L, L): the Hessian of s·tr(XᵀHX) is 2sH
+        # The Hessian of s·tr(XᵀHX) is 2sH: coupled blocks (E, 3L, 3L) for the full factor, each
+        # coordinate's mean block (E, L, L) for node blocks.
         if use_full and not node:
+            Hq = sum(2 * q.scale * (q.coupled_hessian() if any(p.coupled for p in quads) else q.H) for q in quads)
             Hv = _volume_gauss_newton_full(ref, u, J0, gw, V0, opts.volume_local) if opts.volume_local else None
             gv = _global_volume_gradient(ref, u, gw, V0) * math.sqrt(2 * opts.volume_global) if opts.volume_global else None
             full = _full_preconditioner(ref, plan, Hq, Hv, gv)
             if full is not None:
                 return full
             log.warning("full preconditioner not positive definite: using node blocks")
-        H = Hq
+        H = sum(2 * q.scale * q.coordinate_mean() for q in quads)
         if opts.volume_local or opts.volume_global:
             H = H + _volume_gauss_newton(ref, u, J0, gw, V0, opts.volume_local, opts.volume_global)
         return _node_block_preconditioner(ref, free, H)
@@ -520,26 +557,30 @@ def fit_surfaces(
         pre.clear()
         if "U" in parts[0]:
             pre["U"] = torch.stack([p_["U"] for p_ in parts])
+            pre["Hq"] = torch.stack([p_["Hq"] for p_ in parts])
         else:
             pre.update(S=torch.stack([p_["S"] for p_ in parts]), slot=parts[0]["slot"], n_slots=parts[0]["n_slots"])
 
     nf = len(free)
 
-    def params_of(y: Tensor, base: Tensor) -> Tensor:
-        """Parameters ``(B, P, 3)`` from preconditioned variables ``y`` ``(B, nf·3)`` around ``base``."""
+    def params_of(y: Tensor, base: Tensor, with_step: bool = False):
+        """Parameters ``(B, P, 3)`` from preconditioned variables ``y`` ``(B, nf·3)`` around ``base`` (and,
+        with ``with_step``, the step of the free unknowns ``(B, nf, 3)``)."""
         if "U" in pre:
             step = torch.linalg.solve_triangular(pre["U"], y[..., None], upper=True).reshape(B, nf, 3)
         else:
             packed = torch.zeros(B, pre["n_slots"], 3, dtype=dtype, device=dev).index_copy(1, pre["slot"], y.reshape(B, nf, 3))
             S = pre["S"]
             step = (S @ packed.reshape(B, S.shape[1], -1, 3)).reshape(B, -1, 3).index_select(1, pre["slot"])
-        return base.index_copy(1, free, base[:, free] + step)
+        u = base.index_copy(1, free, base[:, free] + step)
+        return (u, step) if with_step else u
 
     smooth_u = smooth.unshifted(ref)
 
-    def objective(u: Tensor, quad: ElementQuadratic, with_min: bool = False):
-        """F (and, with ``with_min``, the smallest J/J₀ at the Gauss points, or None without volume terms)."""
-        f = quad(ref, u)
+    def objective(u: Tensor, quad, with_min: bool = False):
+        """F (and, with ``with_min``, the smallest J/J₀ at the Gauss points, or None without volume terms).
+        ``quad`` is an :class:`ElementQuadratic` or the value of the quadratic terms, already evaluated."""
+        f = quad(ref, u) if isinstance(quad, ElementQuadratic) else quad
         rmin = None
         if opts.volume_global or opts.volume_local:
             g, l, rmin = volume_terms(ref, u, J0, gw, V0, with_min=True)
@@ -556,10 +597,11 @@ def fit_surfaces(
             out["attachment"] = attach(ref, u)
         return {k: v.expand(B) for k, v in out.items()}
 
-    def measure(u: Tensor):
-        """Project the data onto the fitting faces (fixed for the next inner solve), weigh, summarise."""
+    def measure(u: Tensor, start=None):
+        """Project the data onto the fitting faces (fixed for the next inner solve), weigh, summarise;
+        ``start``: the previous round's projection, which seeds the Newton solves (same result, fewer steps)."""
         with torch.no_grad():
-            p = project_to_faces(ref.with_params(u), pts, faces=faces, resolution=opts.resolution)
+            p = project_to_faces(ref.with_params(u), pts, faces=faces, resolution=opts.resolution, start=start)
         wt = _weights(p, opts, base_w, nrm)
         return p, wt, [projection_metrics(p.distance[b], wt[b]) for b in range(B)]
 
@@ -585,38 +627,68 @@ def fit_surfaces(
     u_round = u_start.clone()
     for outer in range(opts.max_outer):
         t_it = time.perf_counter()
-        data = _per_subject_mean(quadratic_from_points(ref, proj.elements, proj.xi, pts, w), w.sum(-1))
+        metric = _metric(proj, opts.sliding) if opts.sliding < 1 else None
+        data = _per_subject_mean(quadratic_from_points(ref, proj.elements, proj.xi, pts, w, metric=metric), w.sum(-1))
         # All quadratic terms merged into one form for the inner solve (terms stay separate for reporting).
         quad = data + smooth_u + attach if attach is not None else data + smooth_u
-        # The preconditioner depends only on the round's start and projections, so a run continued from a
-        # checkpoint (initial=) takes exactly the steps an uninterrupted one does.
-        set_preconditioner(data, u_round)
-
         # One subject: evaluate without the batch dimension (the unbatched kernels are ~20 % faster).
         quad1 = ElementQuadratic(quad.H[0], quad.b[0], quad.c[0]) if B == 1 else quad
 
-        def fun(y: Tensor) -> tuple[Tensor, ...]:
-            with torch.enable_grad():
-                yy = y.detach().requires_grad_(True)
-                u = params_of(yy, u_round)
-                if B == 1:
-                    f, feas = objective(u[0], quad1, with_min=True)
-                    f, feas = f[None], None if feas is None else feas[None]
-                else:
-                    f, feas = objective(u, quad, with_min=True)
-                (g,) = torch.autograd.grad(f.sum(), yy)
-            # The smallest det J / J₀ at the Gauss points lets the line search refuse steps into folds.
-            return (f.detach(), g) if feas is None else (f.detach(), g, feas)
+        def inner(base: Tensor, act: Tensor, max_iter: int) -> tuple[Tensor, object]:
+            """L-BFGS from ``base`` on variables preconditioned at ``base``; returns the parameters and info."""
+            set_preconditioner(data, base)
+            dense = None
+            if "Hq" in pre:
+                # With the dense factor the quadratic terms are exactly f₀ + g₀ᵀδ + ½ δᵀ H δ in the step δ of
+                # the free unknowns: one matrix-vector product per evaluation instead of element blocks and
+                # their DOF map (the coupled blocks of a sliding data term are 3× wider in each direction).
+                with torch.enable_grad():
+                    ub = base.detach().clone().requires_grad_(True)
+                    f0 = quad(ref, ub)
+                    (g0,) = torch.autograd.grad(f0.sum(), ub)
+                dense = (f0.detach(), g0[:, free].reshape(B, -1), pre["Hq"])
 
-        y, info = lbfgs(fun, torch.zeros(B, nf * 3, dtype=dtype, device=dev), max_iter=opts.max_inner,
-                        history=opts.history_size, tol=opts.inner_tol, active=active)
+            def fun(y: Tensor) -> tuple[Tensor, ...]:
+                with torch.enable_grad():
+                    yy = y.detach().requires_grad_(True)
+                    u, step = params_of(yy, base, with_step=True)
+                    if dense is not None:
+                        d = step.reshape(B, -1)
+                        qv = dense[0] + (d * (dense[1] + 0.5 * (dense[2] @ d[..., None])[..., 0])).sum(-1)
+                    if B == 1:
+                        f, feas = objective(u[0], quad1 if dense is None else qv[0], with_min=True)
+                        f, feas = f[None], None if feas is None else feas[None]
+                    else:
+                        f, feas = objective(u, quad if dense is None else qv, with_min=True)
+                    (g,) = torch.autograd.grad(f.sum(), yy)
+                # The smallest det J / J₀ at the Gauss points lets the line search refuse steps into folds.
+                return (f.detach(), g) if feas is None else (f.detach(), g, feas)
+
+            y, inf = lbfgs(fun, torch.zeros(B, nf * 3, dtype=dtype, device=dev), max_iter=max_iter,
+                           history=opts.history_size, tol=opts.inner_tol, active=act, first_step=1.0)
+            with torch.no_grad():
+                return torch.where(act[:, None, None], params_of(y, base), base).detach(), inf
+
+        # The round's first iteration is the Gauss–Newton step of its model, preconditioned at the round's
+        # start. Where that does not already meet the tolerance, the preconditioner is rebuilt where the step
+        # ended (the volume term's Hessian moves with a large step) and L-BFGS goes on from there: the
+        # remaining steps are then nearly Newton steps (on the peer problem ~50 evaluations became ~7).
+        # Both depend only on the round's start and projections, so a run continued from a checkpoint
+        # (initial=) takes exactly the steps an uninterrupted one does.
+        u_first, info = inner(u_round, active, 1)
+        evaluations = info.evaluations
+        more = active & ~info.converged & (info.iterations > 0)
+        u = u_first
+        if opts.max_inner > 1 and bool(more.any()):
+            u_more, info2 = inner(u_first, more, opts.max_inner - 1)
+            u = torch.where(more[:, None, None], u_more, u_first)
+            evaluations += info2.evaluations
         with torch.no_grad():
-            u = params_of(y, u_round)
             tv_all = terms(u, data)
             if None in f_initial:
                 f0_all = terms(u_start, data)
             u_round = torch.where(active[:, None, None], u, u_round).detach().clone()
-            proj, w, mcur = measure(u_round)
+            proj, w, mcur = measure(u_round, start=proj)
             V = ref.volume(params=u_round)
             V = V.expand(B) if V.dim() == 0 else V
         for b in range(B):
@@ -657,7 +729,7 @@ def fit_surfaces(
                 "points_used": mb["points_used"],
                 "volume_change_percent": 100 * (float(V[b]) - float(V0)) / float(V0),
                 "min_jacobian": float(rep.min_jacobian.min()),
-                "evaluations": info.evaluations,
+                "evaluations": evaluations,
                 "time_s": time.perf_counter() - t_it,
             }
             if truth[b] is not None:

@@ -49,10 +49,12 @@ def lbfgs(
     max_backtracks: int = 30,
     active: Tensor | None = None,
     margin: float = 0.05,
+    first_step: float | None = None,
 ) -> tuple[Tensor, LBFGSInfo]:
     """Minimise B independent objectives ``fun(x) -> (f (B,), ∇f (B, n))`` from ``x0`` ``(B, n)``.
 
-    Line search per subject: from the trial step (1; before the first curvature pair min(1, 1/‖g‖₁)),
+    Line search per subject: from the trial step (1; before the first curvature pair ``first_step``, by
+    default min(1, 1/‖g‖₁) as ``torch.optim.LBFGS`` starts),
     expand ×4 up to the unit step while the Armijo condition holds and the slope is still steeper than
     ``c2`` × the initial one, shrink by safeguarded cubic interpolation while it fails (non-finite values
     count as failures). Steps beyond the unit step are never tried: in the fit's preconditioned variables
@@ -118,10 +120,14 @@ def lbfgs(
             gamma[bad] = 1
         d = d * act[:, None]
         # Trial step: 1 (the L-BFGS model is scaled by γ), except before any curvature pair is stored, where
-        # the preconditioner may be far from the Hessian: min(1, 1/‖g‖₁), as torch.optim.LBFGS starts.
+        # the preconditioner may be far from the Hessian: first_step, or min(1, 1/‖g‖₁) as torch.optim.LBFGS
+        # starts (a caller whose variables are preconditioned by the Hessian passes 1: the Newton step).
         t = torch.ones(B, dtype=dt, device=dev)
         if k == 0:
-            t = torch.clamp(1 / g.abs().sum(-1).clamp_min(torch.finfo(dt).tiny), max=1.0)
+            if first_step is None:
+                t = torch.clamp(1 / g.abs().sum(-1).clamp_min(torch.finfo(dt).tiny), max=1.0)
+            else:
+                t = torch.full((B,), float(first_step), dtype=dt, device=dev)
         need = act.clone()
         have = torch.zeros(B, dtype=torch.bool, device=dev)  # an Armijo point has been found
         shrunk = torch.zeros(B, dtype=torch.bool, device=dev)

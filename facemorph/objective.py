@@ -54,6 +54,11 @@ __all__ = [
 class ElementQuadratic:
     """``s · (Σ_e tr(X_eᵀ H_e X_e) − 2 tr(X_eᵀ b_e) + c)``; ``H`` ``(..., E, L, L)``, ``b`` ``(..., E, L, 3)``.
 
+    *Coupled* forms, whose coordinates interact (a data term that weighs a residual's normal and tangential
+    parts differently), have ``H`` ``(..., E, 3L, 3L)`` acting on ``vec(X_e)`` with rows ``(l, c)``
+    (row-major over ``(L, 3)``): ``s · (Σ_e vec(X_e)ᵀ H_e vec(X_e) − 2 vec(X_e)ᵀ vec(b_e) + c)``. The two kinds
+    add (the separable one is expanded as ``H ⊗ I₃``).
+
     ``u0``, when set, shifts the form to act on ``u − u0`` (the smoothing term acts on displacements).
     """
 
@@ -63,29 +68,61 @@ class ElementQuadratic:
     scale: float = 1.0
     u0: Tensor | None = None
 
+    @property
+    def coupled(self) -> bool:
+        """Whether ``H`` couples the coordinates (``(..., E, 3L, 3L)``)."""
+        return self.H.shape[-1] == 3 * self.b.shape[-2]
+
+    def _apply(self, X: Tensor) -> Tensor:
+        """``H X`` as ``(..., E, L, 3)`` for either kind."""
+        if self.coupled:
+            return (self.H @ X.flatten(-2)[..., None])[..., 0].reshape(X.shape)
+        return self.H @ X
+
     def __call__(self, mesh: HermiteMesh, u: Tensor) -> Tensor:
         X = mesh.element_dofs(u if self.u0 is None else u - self.u0)
         # One batched matmul: tr(Xᵀ H X) − 2 tr(Xᵀ b) = Σ X ⊙ (H X − 2 b).
-        return self.scale * ((X * (self.H @ X - 2 * self.b)).sum((-1, -2, -3)) + self.c)
+        return self.scale * ((X * (self._apply(X) - 2 * self.b)).sum((-1, -2, -3)) + self.c)
 
     def unshifted(self, mesh: HermiteMesh) -> "ElementQuadratic":
         """The same form acting on ``u`` directly: (u − u₀)ᵀH(u − u₀) = uᵀHu − 2uᵀ(H u₀) + u₀ᵀH u₀."""
         if self.u0 is None:
             return self
         X0 = mesh.element_dofs(self.u0)
-        HX0 = self.H @ X0
+        HX0 = self._apply(X0)
         return ElementQuadratic(self.H, self.b + HX0, self.c + (X0 * (HX0 + 2 * self.b)).sum((-1, -2, -3)), self.scale)
+
+    def coupled_hessian(self) -> Tensor:
+        """``H`` as coupled blocks ``(..., E, 3L, 3L)`` (``H ⊗ I₃`` for a separable form); scale not applied."""
+        if self.coupled:
+            return self.H
+        L = self.H.shape[-1]
+        eye = torch.eye(3, dtype=self.H.dtype, device=self.H.device)
+        return (self.H[..., :, None, :, None] * eye[:, None, :]).reshape(*self.H.shape[:-2], 3 * L, 3 * L)
+
+    def coordinate_mean(self) -> Tensor:
+        """``(..., E, L, L)``: the coordinate blocks' mean, ``(1/3) Σ_c H[(l, c), (m, c)]`` (``H`` if separable)."""
+        if not self.coupled:
+            return self.H
+        L = self.b.shape[-2]
+        Hc = self.H.reshape(*self.H.shape[:-2], L, 3, L, 3)
+        return torch.diagonal(Hc, dim1=-3, dim2=-1).mean(-1)
 
     def __add__(self, other: "ElementQuadratic") -> "ElementQuadratic":
         """Sum of two forms (shifts, if any, are folded in first; needs no mesh when neither is shifted)."""
         if self.u0 is not None or other.u0 is not None:
             raise ValueError("add shifted forms via .unshifted(mesh) first")
-        return ElementQuadratic(
-            self.scale * self.H + other.scale * other.H,
-            self.scale * self.b + other.scale * other.b,
-            self.scale * self.c + other.scale * other.c,
-            1.0,
-        )
+        if self.coupled or other.coupled:
+            H = self.scale * self.coupled_hessian() + other.scale * other.coupled_hessian()
+        else:
+            H = self.scale * self.H + other.scale * other.H
+        return ElementQuadratic(H, self.scale * self.b + other.scale * other.b, self.scale * self.c + other.scale * other.c, 1.0)
+
+
+#: The 6 coordinate pairs c ≤ d of a symmetric 3 × 3 metric, and the pair of each (c, d).
+_PAIR_C = torch.tensor([0, 0, 0, 1, 1, 2])
+_PAIR_D = torch.tensor([0, 1, 2, 1, 2, 2])
+_PAIR_OF = torch.tensor([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 
 
 def quadratic_from_points(
@@ -96,6 +133,7 @@ def quadratic_from_points(
     weights: Tensor | None = None,
     derivs: Sequence[Sequence[int]] | None = None,
     chunk: int = 4096,
+    metric: Tensor | None = None,
 ) -> ElementQuadratic:
     """Accumulate ``Σ_n w_n ‖∂^a x(e_n, ξ_n) − t_n‖²`` into element blocks.
 
@@ -104,6 +142,9 @@ def quadratic_from_points(
         targets: ``(..., N, 3)`` target values (or ``(..., N, M, 3)`` with ``derivs`` of length M).
         weights: ``(..., N)`` (or ``(..., N, M)``) non-negative weights; default 1.
         derivs: which ξ-derivatives the rows constrain (default: positions).
+        metric: optional ``(..., N, 3, 3)`` symmetric positive semi-definite matrices ``G_n``: the residual
+            ``r_n = x − t_n`` is measured as ``r_nᵀ G_n r_n`` instead of ``‖r_n‖²`` (positions only). The
+            result is then a coupled form (see :class:`ElementQuadratic`).
 
     Returns:
         an :class:`ElementQuadratic` with ``scale = 1``: the plain weighted *sum*.
@@ -130,49 +171,74 @@ def quadratic_from_points(
         )
     if not bool(torch.isfinite(t).all()) or not bool(torch.isfinite(w).all()):
         raise MeshError("targets and weights must be finite (NaN or inf found)")
+    G = None
+    if metric is not None:
+        G = torch.as_tensor(metric, dtype=mesh.dtype, device=mesh.device)
+        if M != 1 or G.shape != (*batch, N, 3, 3):
+            raise MeshError(f"metric must be (..., N, 3, 3) for position rows, got {tuple(G.shape)} with {M} row kinds")
+        if not bool(torch.isfinite(G).all()):
+            raise MeshError("metric must be finite (NaN or inf found)")
     E, L = mesh.n_elements, mesh.n_local
     nb = int(np.prod(batch)) if len(batch) else 1
     eb = elements.reshape(nb, N)
     xb, tb, wb = xi.reshape(nb, N, -1), t.reshape(nb, N, M, 3), w.reshape(nb, N, M)
-    H = torch.zeros(nb * E, L, L, dtype=mesh.dtype, device=mesh.device)
-    b = torch.zeros(nb * E, L, 3, dtype=mesh.dtype, device=mesh.device)
-    c = torch.zeros(nb, dtype=mesh.dtype, device=mesh.device)
-    offs = (torch.arange(nb, device=mesh.device) * E)[:, None]
+    Gb = None if G is None else G.reshape(nb, N, 3, 3)
+    # With a metric the right-hand side and constant see G t: b = Σ w B ⊗ (G t), c = Σ w tᵀ G t.
+    rhs = tb if Gb is None else (Gb @ tb[:, :, 0, :, None])[:, :, None, :, 0]
+    c = (wb * (tb * rhs).sum(-1)).sum((1, 2))
+    W = 3 * L if Gb is not None else L
+    dev, dt = mesh.device, mesh.dtype
+    offs = (torch.arange(nb, device=dev) * E)[:, None]
     key_all = (eb + offs).reshape(-1)
     counts = torch.bincount(key_all, minlength=nb * E)
     n_max = int(counts.max()) if N else 0
+
+    def outer(Bw: Tensor, B: Tensor, g: Tensor | None) -> Tensor:
+        """``Σ_rows Bwᵀ B`` per leading index (..., R, L) → (..., W, W); with g (..., R, 3, 3) coupled:
+        block (c, d) is Σ_rows g_cd Bwᵀ B, computed for the 6 pairs c ≤ d (g is symmetric)."""
+        if g is None:
+            return Bw.transpose(-1, -2) @ B
+        g6 = g[..., _PAIR_C, _PAIR_D]  # (..., R, 6)
+        A = (Bw[..., :, None] * g6[..., None, :]).flatten(-2)  # (..., R, L·6): [l, pair]
+        Hr = (A.transpose(-1, -2) @ B).reshape(*A.shape[:-2], L, 6, L)  # [l, pair, m]
+        Hr = Hr[..., _PAIR_OF.reshape(-1), :].reshape(*A.shape[:-2], L, 3, 3, L)  # [l, c, d, m]
+        return Hr.transpose(-1, -2).reshape(*A.shape[:-2], 3 * L, 3 * L)  # [l, c, m, d]
+
     if N and nb * E * n_max * M <= 4 * nb * N * M + (1 << 16):
         # Rows grouped by element and padded to the fullest element: H_e = B_eᵀ W B_e as one batched matmul
         # instead of scattering N outer products of size L × L.
         order = torch.argsort(key_all, stable=True)
         ks = key_all[order]
         start = torch.cumsum(counts, 0) - counts
-        slot = torch.arange(len(ks), device=mesh.device) - start[ks]
+        slot = torch.arange(len(ks), device=dev) - start[ks]
         B = hermite.tensor_basis(mesh.basis, xb.reshape(-1, xb.shape[-1])[order], derivs)  # (nb·N, M, L)
-        ww = wb.reshape(-1, M)[order]
-        tt = tb.reshape(-1, M, 3)[order]
-        Bp = torch.zeros(nb * E, n_max, M, L, dtype=mesh.dtype, device=mesh.device)
+        Bp = torch.zeros(nb * E, n_max, M, L, dtype=dt, device=dev)
         Bp[ks, slot] = B
-        Wp = torch.zeros(nb * E, n_max, M, dtype=mesh.dtype, device=mesh.device)
-        Wp[ks, slot] = ww
-        Tp = torch.zeros(nb * E, n_max, M, 3, dtype=mesh.dtype, device=mesh.device)
-        Tp[ks, slot] = tt
+        Wp = torch.zeros(nb * E, n_max, M, dtype=dt, device=dev)
+        Wp[ks, slot] = wb.reshape(-1, M)[order]
+        Tp = torch.zeros(nb * E, n_max, M, 3, dtype=dt, device=dev)
+        Tp[ks, slot] = rhs.reshape(-1, M, 3)[order]
+        Gp = None
+        if Gb is not None:
+            Gp = torch.zeros(nb * E, n_max, 3, 3, dtype=dt, device=dev)
+            Gp[ks, slot] = Gb.reshape(-1, 3, 3)[order]
         Bf = Bp.reshape(nb * E, n_max * M, L)
         BWf = (Bp * Wp[..., None]).reshape(nb * E, n_max * M, L)
-        H = BWf.transpose(1, 2) @ Bf
+        H = outer(BWf, Bf, Gp)
         b = BWf.transpose(1, 2) @ Tp.reshape(nb * E, n_max * M, 3)
-        c = (wb * (tb**2).sum(-1)).sum((1, 2))
-        return ElementQuadratic(H.reshape(*batch, E, L, L), b.reshape(*batch, E, L, 3), c.reshape(batch))
-    for s in range(0, N, chunk):
-        B = hermite.tensor_basis(mesh.basis, xb[:, s : s + chunk], derivs)  # (nb, n, M, L)
-        ww = wb[:, s : s + chunk]
-        tt = tb[:, s : s + chunk]
-        key = (eb[:, s : s + chunk] + offs).reshape(-1)
-        Bw = B * ww[..., None]
-        H.index_add_(0, key, torch.einsum("bnml,bnmk->bnlk", Bw, B).reshape(-1, L, L))
-        b.index_add_(0, key, torch.einsum("bnml,bnmc->bnlc", Bw, tt).reshape(-1, L, 3))
-        c += (ww * (tt**2).sum(-1)).sum((1, 2))
-    return ElementQuadratic(H.reshape(*batch, E, L, L), b.reshape(*batch, E, L, 3), c.reshape(batch))
+        return ElementQuadratic(H.reshape(*batch, E, W, W), b.reshape(*batch, E, L, 3), c.reshape(batch))
+    H = torch.zeros(nb * E, W, W, dtype=dt, device=dev)
+    b = torch.zeros(nb * E, L, 3, dtype=dt, device=dev)
+    step = chunk if Gb is None else max(1, chunk // 9)
+    for s in range(0, N, step):
+        B = hermite.tensor_basis(mesh.basis, xb[:, s : s + step], derivs)  # (nb, n, M, L)
+        Bw = B * wb[:, s : s + step, :, None]
+        key = (eb[:, s : s + step] + offs).reshape(-1)
+        g = None if Gb is None else Gb[:, s : s + step, None]  # (nb, n, 1, 3, 3)
+        Ho = outer(Bw.reshape(-1, M, L), B.reshape(-1, M, L), None if g is None else g.reshape(-1, 1, 3, 3))
+        H.index_add_(0, key, Ho)
+        b.index_add_(0, key, torch.einsum("bnml,bnmc->bnlc", Bw, rhs[:, s : s + step]).reshape(-1, L, 3))
+    return ElementQuadratic(H.reshape(*batch, E, W, W), b.reshape(*batch, E, L, 3), c.reshape(batch))
 
 
 #: Robust losses for iteratively reweighted least squares: weight w(r) = ρ'(r²) for residual r / scale.
@@ -236,8 +302,9 @@ def smoothing_term(
     pts, w = hermite.gauss_rule(2, order, mesh.dtype, mesh.device)
     a1, a2 = alpha
     b11, b12, b22 = beta
-    el, xi = mesh.face_points(faces, pts)
-    q = None
+    wts = torch.tensor([a1, a2, b11, 2 * b12, b22], dtype=mesh.dtype, device=mesh.device)
+    E, L = mesh.n_elements, mesh.n_local
+    H = torch.zeros(E, L, L, dtype=mesh.dtype, device=mesh.device)
     for fnum in np.unique(faces[:, 1]):
         sel = np.nonzero(faces[:, 1] == fnum)[0]
         if mesh.dim == 2:
@@ -253,16 +320,21 @@ def smoothing_term(
             return tuple(a)
 
         derivs = [mi(u=1), mi(v=1), mi(u=2), mi(u=1, v=1), mi(v=2)]
-        wts = torch.tensor([a1, a2, b11, 2 * b12, b22], dtype=mesh.dtype, device=mesh.device)
-        G = len(pts)
-        idx = torch.as_tensor((sel[:, None] * G + np.arange(G)[None]).reshape(-1), device=mesh.device)
-        e_f, xi_f = el[idx], xi[idx]
-        ww = (w.repeat(len(sel))[:, None] * wts[None]) / len(faces)
-        t = torch.zeros(len(idx), len(derivs), 3, dtype=mesh.dtype, device=mesh.device)
-        part = quadratic_from_points(mesh, e_f, xi_f, t, ww, derivs)
-        q = part if q is None else q + part
-    q.u0 = (mesh.params if reference is None else reference).detach()
-    return q
+        # The integral is over ξ, so every face with this number has the same block: one face's rule.
+        _, xi_f = mesh.face_points(faces[sel[:1]], pts)
+        Hf = _gram(mesh, xi_f, derivs, w[:, None] * wts[None] / len(faces))
+        el = torch.as_tensor(faces[sel, 0], device=mesh.device)
+        H.index_add_(0, el, Hf.expand(len(sel), L, L))
+    zero = torch.zeros(E, L, 3, dtype=mesh.dtype, device=mesh.device)
+    return ElementQuadratic(H, zero, torch.zeros((), dtype=mesh.dtype, device=mesh.device), 1.0,
+                            (mesh.params if reference is None else reference).detach())
+
+
+def _gram(mesh: HermiteMesh, xi: Tensor, derivs: Sequence[Sequence[int]], w: Tensor) -> Tensor:
+    """``Σ_g Σ_m w[g, m] ∂^{a_m}B(ξ_g) ∂^{a_m}B(ξ_g)ᵀ`` ``(L, L)``: one element's block of a ξ-space integral."""
+    B = hermite.tensor_basis(mesh.basis, xi, derivs)  # (G, M, L)
+    Bw = (B * w[..., None]).reshape(-1, B.shape[-1])
+    return Bw.transpose(0, 1) @ B.reshape(-1, B.shape[-1])
 
 
 def volume_smoothing_term(
@@ -290,14 +362,13 @@ def volume_smoothing_term(
             a[j] += 1
             derivs.append(tuple(a))
             wts.append(beta * (1 if i == j else 2))
-    E, G = mesh.n_elements, len(pts)
-    el = torch.arange(E, device=mesh.device).repeat_interleave(G)
-    xi = pts.repeat(E, 1)
-    ww = w.repeat(E)[:, None] * torch.tensor(wts, dtype=mesh.dtype, device=mesh.device)[None] / E
-    t = torch.zeros(E * G, len(derivs), 3, dtype=mesh.dtype, device=mesh.device)
-    q = quadratic_from_points(mesh, el, xi, t, ww, derivs)
-    q.u0 = (mesh.params if reference is None else reference).detach()
-    return q
+    E, L = mesh.n_elements, mesh.n_local
+    # A ξ-space integral: every element has the same block (its DOF map carries the element's geometry).
+    ww = w[:, None] * torch.tensor(wts, dtype=mesh.dtype, device=mesh.device)[None] / E
+    H = _gram(mesh, pts, derivs, ww).expand(E, L, L).contiguous()
+    zero = torch.zeros(E, L, 3, dtype=mesh.dtype, device=mesh.device)
+    return ElementQuadratic(H, zero, torch.zeros((), dtype=mesh.dtype, device=mesh.device), 1.0,
+                            (mesh.params if reference is None else reference).detach())
 
 
 def _gauss_jacobians(mesh: HermiteMesh, u: Tensor, order: int) -> tuple[Tensor, Tensor]:

@@ -57,6 +57,7 @@ class Projection(NamedTuple):
     distance: Tensor  # (..., N) mm
     normal: Tensor  # (..., N, 3) outward unit normal of the face at the closest point
     on_boundary: Tensor  # (..., N) bool: closest point on a free edge of the group (point lies beyond it)
+    edge_tangent: Tensor  # (..., N, 3) unit tangent of that free edge; zero off the boundary and at corners
 
 
 class Embedding(NamedTuple):
@@ -262,10 +263,15 @@ def _face_newton(Q: Tensor, p: Tensor, uv: Tensor, max_iter: int, tol: float) ->
     on the true objective. The full Hessian JᵀJ + Σ r·x,ij gives quadratic convergence; where it is not
     positive definite (far points on concave sides) the damped Gauss–Newton matrix JᵀJ is used instead.
     Second derivatives are evaluated at every trial point, so an accepted trial needs no new evaluation.
+    A row stops when its step is below ``tol``, or when a full Newton step (no backtracking, exact Hessian)
+    is below ``max(tol, min(1e-7, √tol))``: quadratic convergence leaves an error of the order of its
+    square, so the confirming iteration is skipped.
     """
     M = len(uv)
     uv_out = uv.clone()
     d2_out = uv.new_empty(M)
+    # A full Newton step this short is in the quadratic regime: the error after it is ~ its square.
+    quad_tol = max(tol, min(1e-7, tol**0.5))
     idx = torch.arange(M, device=uv.device)
     q, pp, w = Q, p, uv
     D = _eval_face(q, w, 2)
@@ -309,7 +315,8 @@ def _face_newton(Q: Tensor, p: Tensor, uv: Tensor, max_iter: int, tol: float) ->
         new = torch.where(ok[:, None], new, w)
         D = torch.where(ok[:, None, None, None], Dn, D)
         fcur = torch.where(ok, fn, f0)
-        done = ((new - w).abs().amax(-1) <= tol) | ~ok
+        stepn = (new - w).abs().amax(-1)
+        done = (stepn <= tol) | ((stepn <= quad_tol) & (alpha == 1) & pd) | ~ok
         if it == max_iter - 1:
             done = torch.ones_like(done)
         di = idx[done]
@@ -406,8 +413,13 @@ def _prepare_faces(mesh: HermiteMesh, group, faces, resolution: int) -> _FaceSet
 
 
 def _project_flat(fs: _FaceSet, p: Tensor, sub: Tensor, n_seeds: int, seed: str, max_iter: int, tol: float,
-                  max_seeds: int = 256, max_rounds: int = 4) -> tuple[Tensor, Tensor, Tensor]:
-    """Closest face row ``(M,)``, uv ``(M, 2)`` and squared distance ``(M,)`` of points ``p`` ``(M, 3)``."""
+                  max_seeds: int = 256, max_rounds: int = 4,
+                  start: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Closest face row ``(M,)``, uv ``(M, 2)`` and squared distance ``(M,)`` of points ``p`` ``(M, 3)``.
+
+    ``start``: optional first guesses ``(row (M,), uv (M, 2))`` (row −1: none) for the first Newton solve,
+    instead of the nearest tessellation vertex; the search for closer faces is the same either way.
+    """
     F = len(fs.faces)
     R = len(fs.grid_uv)
     M = len(p)
@@ -421,6 +433,10 @@ def _project_flat(fs: _FaceSet, p: Tensor, sub: Tensor, n_seeds: int, seed: str,
     k = min(max(1, n_seeds), V)
     nn, dv = _nearest(fs.grid, p, sub, k, seed)
     row, uv = nn[:, 0] // R, fs.grid_uv[nn[:, 0] % R]
+    if start is not None:
+        have = start[0] >= 0
+        row = torch.where(have, start[0], row)
+        uv = torch.where(have[:, None], start[1].to(uv).clamp(0, 1), uv)
     uv, d2 = _face_newton(fs.Q[sub * F + row], p, uv, max_iter, tol)
     scale = p.abs().max() if M else p.new_tensor(1.0)
     tiny = (100 * torch.finfo(p.dtype).eps * (1 + scale)) ** 2
@@ -511,7 +527,8 @@ def _project_flat(fs: _FaceSet, p: Tensor, sub: Tensor, n_seeds: int, seed: str,
 
 
 def _finish_projection(fs: _FaceSet, p: Tensor, sub: Tensor, row: Tensor, uv: Tensor, tol: float, dim: int):
-    """Elements, faces, ξ, points, distances, outward normals and boundary flags of flat projections."""
+    """Elements, faces, ξ, points, distances, outward normals, boundary flags and free-edge tangents of flat
+    projections."""
     F = len(fs.faces)
     dev = p.device
     Q = fs.Q[sub * F + row]
@@ -536,8 +553,13 @@ def _finish_projection(fs: _FaceSet, p: Tensor, sub: Tensor, row: Tensor, uv: Te
         const = _FIXED_VAL.to(dtype=p.dtype, device=dev)[fn]
         full = torch.cat([uv, const[:, None]], -1)
         xi = full.gather(1, _XI_SRC.to(dev)[fn])
-    on_b = (_touch(uv, 10 * tol) & fs.topo.free_edges[row]).any(1)
-    return el, fn, xi, x, (x - p).norm(dim=-1), n, on_b
+    te = _touch(uv, 10 * tol) & fs.topo.free_edges[row]  # (M, 4): on the free edge u=0, u=1, v=0, v=1
+    on_b = te.any(1)
+    # Along a free edge u = const the tangent is x_v, along v = const x_u; at a corner of two free edges none.
+    on_u, on_v = te[:, :2].any(1), te[:, 2:].any(1)
+    tan = torch.where(on_u[:, None], xv, xu) * (on_u ^ on_v)[:, None].to(xu)
+    tan = tan / tan.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(p.dtype).tiny)
+    return el, fn, xi, x, (x - p).norm(dim=-1), n, on_b, tan
 
 
 @torch.no_grad()
@@ -552,6 +574,7 @@ def project_to_faces(
     n_seeds: int = 16,
     max_seeds: int = 256,
     seed: str = "auto",
+    start: Projection | None = None,
 ) -> Projection:
     """Closest points of a face group (or of the external faces) to ``points``.
 
@@ -575,6 +598,11 @@ def project_to_faces(
             solved; a point whose k-th vertex is still too near to rule out the rest asks for 4x more,
             up to ``max_seeds`` (beyond that, far from a crumpled surface, a local minimum may be kept).
         seed: ``"auto"`` (KD-tree on the CPU, torch brute force elsewhere), ``"kdtree"`` or ``"brute"``.
+        start: an earlier projection of the same points (e.g. before the mesh moved a little, as between ICP
+            rounds): its face and uv start each point's first Newton solve in place of the nearest
+            tessellation vertex. The search for closer faces is unchanged, so the result is as exact as
+            without it; it only converges in fewer iterations. Rows whose face is not in the group are
+            seeded as usual.
 
     Returns:
         :class:`Projection` with batch shape ``broadcast(mesh batch, points batch)``; ``xi`` is
@@ -599,12 +627,23 @@ def project_to_faces(
     fs = _prepare_faces(mesh, group, faces, resolution)
     batch, p, sub, N = _flatten_batch(mesh, points)
     tol = _default_tol(mesh.dtype) if tol is None else float(tol)
-    row, uv, _ = _project_flat(fs, p, sub, max(1, int(n_seeds)), seed, max_iter, tol, max(1, int(max_seeds)))
-    el, fn, xi, x, dist, nrm, onb = _finish_projection(fs, p, sub, row, uv, tol, mesh.dim)
+    first = None
+    if start is not None:
+        se, sf_ = start.elements.reshape(-1).to(p.device), start.faces.reshape(-1).to(p.device)
+        if len(se) != len(p):
+            raise MeshError(f"start has {len(se)} points, expected {len(p)}")
+        # (element, face) → row of the sorted face table; −1 where the start's face is not in this group.
+        keys = torch.as_tensor(fs.faces[:, 0] * 8 + fs.faces[:, 1], device=p.device)
+        want = se * 8 + sf_
+        pos = torch.searchsorted(keys, want).clamp(max=len(keys) - 1)
+        first = (torch.where(keys[pos] == want, pos, torch.full_like(pos, -1)), start.uv.reshape(-1, 2))
+    row, uv, _ = _project_flat(fs, p, sub, max(1, int(n_seeds)), seed, max_iter, tol, max(1, int(max_seeds)),
+                               start=first)
+    el, fn, xi, x, dist, nrm, onb, tan = _finish_projection(fs, p, sub, row, uv, tol, mesh.dim)
     sh = (*batch, N)
     return Projection(
         el.reshape(sh), fn.reshape(sh), xi.reshape(*sh, mesh.dim), uv.reshape(*sh, 2), x.reshape(*sh, 3),
-        dist.reshape(sh), nrm.reshape(*sh, 3), onb.reshape(sh),
+        dist.reshape(sh), nrm.reshape(*sh, 3), onb.reshape(sh), tan.reshape(*sh, 3),
     )
 
 
@@ -812,7 +851,7 @@ def embed_points(
         oi = torch.nonzero(out).reshape(-1)
         fs = _prepare_faces(mesh, None, None, 8)
         row, uv, _ = _project_flat(fs, p[oi], sub[oi], 16, "auto", max_iter, xtol)
-        el_o, _, xi_o, x_o, d_o, _, _ = _finish_projection(fs, p[oi], sub[oi], row, uv, xtol, 3)
+        el_o, _, xi_o, x_o, d_o, _, _, _ = _finish_projection(fs, p[oi], sub[oi], row, uv, xtol, 3)
         if outside == "extrapolate":
             co = Cf[sub[oi] * E + el_o]
             xi_o, d_o = _cell_newton(co, p[oi], xi_o, max_iter, xtol, -10.0, 11.0)

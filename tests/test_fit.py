@@ -134,15 +134,21 @@ def test_inverted_elements_raise_fit_error():
     assert info.value.elements
 
 
-def test_rounds_from_initial_parameters_equal_one_multi_round_fit(sag):
+def test_rounds_from_initial_parameters_equal_one_multi_round_fit():
     """Two rounds in one call equal one round, then one more started from its parameters (``initial=``):
-    what makes a resumed run end where an uninterrupted one does."""
-    opts = dict(max_outer=2, max_inner=30, tol=0.0)
-    both = _fit(sag, **opts)
-    first = _fit(sag, **{**opts, "max_outer": 1})
-    second = fit_surface(sag.mesh, sag.points, FitOptions(**{**opts, "max_outer": 1}), attachments=sag.attachments,
+    what makes a resumed run end where an uninterrupted one does. Within one call the second round's
+    projection is seeded by the first's (``start=``), in the resumed call from the tessellation; both are
+    exact, so the rounds agree to rounding once the inner solves converge (here: full preconditioner)."""
+    from facemorph.builders import shell_mesh
+
+    case = make_case("sag", shell_mesh((4, 3, 1)), n_points=1500, seed=3, n_attachments=15)
+    opts = dict(max_outer=2, max_inner=100, tol=0.0)
+    both = _fit(case, **opts)
+    first = _fit(case, **{**opts, "max_outer": 1})
+    second = fit_surface(case.mesh, case.points, FitOptions(**{**opts, "max_outer": 1}), attachments=case.attachments,
                          initial=first.mesh.params)
-    torch.testing.assert_close(second.mesh.params, both.mesh.params, rtol=0, atol=1e-9)
+    assert max(h["evaluations"] for h in both.history + second.history) < 100  # converged, not capped
+    torch.testing.assert_close(second.mesh.params, both.mesh.params, rtol=0, atol=1e-8)
     assert second.metrics["rms_initial"] == both.metrics["rms_initial"]
     assert second.metrics["rms_start"] == pytest.approx(first.metrics["rms_final"])
     assert second.metrics["volume_change_percent"] == pytest.approx(both.metrics["volume_change_percent"], abs=1e-9)

@@ -167,3 +167,72 @@ def test_grouped_and_scattered_assembly_agree():
         q = quadratic_from_points(mesh, e, xi, pts)
         direct = ((mesh.evaluate(e, xi, params=u) - pts) ** 2).sum()
         torch.testing.assert_close(q(mesh, u), direct, rtol=1e-10, atol=1e-8)
+
+
+def _metrics(n, g, sliding=0.3):
+    """Random sliding metrics: s²I + (1 − s²) n nᵀ (a surface normal) and some edge-like I − (1 − s²) t tᵀ."""
+    nrm = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=-1)
+    eye = torch.eye(3, dtype=torch.float64)
+    s2 = sliding**2
+    G = s2 * eye + (1 - s2) * nrm[:, :, None] * nrm[:, None, :]
+    G[::7] = eye - (1 - s2) * nrm[::7, :, None] * nrm[::7, None, :]
+    return G
+
+
+def test_metric_data_term_equals_direct_evaluation_on_both_assembly_paths():
+    """A per-point metric rᵀ G r (the sliding data term) gives a coupled form (E, 3L, 3L) that equals the
+    direct sum, with its gradient, on the grouped and the scattered assembly; identity metrics give the
+    separable form back."""
+    mesh = shell_mesh((20, 10, 1))
+    el, xi, g = _points(mesh, 600)
+    pts = torch.randn(600, 3, generator=g, dtype=torch.float64) * 20
+    w = torch.rand(600, generator=g, dtype=torch.float64)
+    G = _metrics(600, g)
+    crowded = torch.zeros_like(el)
+    crowded[:3] = torch.tensor([1, 2, 3])
+    for e in (el, crowded):
+        q = quadratic_from_points(mesh, e, xi, pts, w, metric=G)
+        assert q.coupled and q.H.shape == (mesh.n_elements, 3 * mesh.n_local, 3 * mesh.n_local)
+        ua = _perturbed(mesh, g).requires_grad_(True)
+        ub = ua.detach().clone().requires_grad_(True)
+        fa = q(mesh, ua)
+        r = mesh.evaluate(e, xi, params=ub) - pts
+        fb = (w * torch.einsum("nc,ncd,nd->n", r, G, r)).sum()
+        torch.testing.assert_close(fa, fb, rtol=1e-10, atol=1e-8)
+        fa.backward()
+        fb.backward()
+        torch.testing.assert_close(ua.grad, ub.grad, rtol=1e-9, atol=1e-8)
+        eye = torch.eye(3, dtype=torch.float64).expand(600, 3, 3)
+        qi = quadratic_from_points(mesh, e, xi, pts, w, metric=eye)
+        qs = quadratic_from_points(mesh, e, xi, pts, w)
+        u = ua.detach()
+        torch.testing.assert_close(qi(mesh, u), qs(mesh, u), rtol=1e-11, atol=1e-8)
+        torch.testing.assert_close(qi.H, qs.coupled_hessian(), rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(qi.coordinate_mean(), qs.H, rtol=1e-12, atol=1e-12)
+
+
+def test_coupled_forms_add_shift_and_gradcheck(mesh):
+    el, xi, g = _points(mesh, 40)
+    pts = torch.randn(40, 3, generator=g, dtype=torch.float64) * 10
+    q = data_term(mesh, el, xi, pts)
+    qc = quadratic_from_points(mesh, el, xi, pts, metric=_metrics(40, g))
+    s = smoothing_term(mesh, mesh.faces_of("skin"))
+    u = _perturbed(mesh, g, 0.1)
+    total = qc + s.unshifted(mesh) + q
+    assert total.coupled
+    torch.testing.assert_close(total(mesh, u), qc(mesh, u) + s(mesh, u) + q(mesh, u), rtol=1e-11, atol=1e-9)
+    # a coupled form shifted by a reference acts on displacements, like the separable ones
+    shifted = type(qc)(qc.H, qc.b, qc.c, 1.0, mesh.params.detach())
+    torch.testing.assert_close(shifted.unshifted(mesh)(mesh, u), shifted(mesh, u), rtol=1e-11, atol=1e-9)
+    assert torch.autograd.gradcheck(lambda x: qc(mesh, x), (u.clone().requires_grad_(True),))
+
+
+def test_bad_metric_is_reported(mesh):
+    el, xi, _ = _points(mesh, 5)
+    t = torch.zeros(5, 3, dtype=torch.float64)
+    with pytest.raises(MeshError, match="metric must be"):
+        quadratic_from_points(mesh, el, xi, t, metric=torch.eye(3, dtype=torch.float64).expand(4, 3, 3))
+    G = torch.eye(3, dtype=torch.float64).repeat(5, 1, 1)
+    G[1, 0, 0] = float("nan")
+    with pytest.raises(MeshError, match="finite"):
+        quadratic_from_points(mesh, el, xi, t, metric=G)

@@ -212,6 +212,25 @@ def test_surface_mesh_equals_skin(shell, shell_points, shell_projection):
     assert bool((pr2.on_boundary == pr3.on_boundary[:2000]).all())
 
 
+def test_start_from_an_earlier_projection_gives_the_same_result(shell, shell_points, shell_projection):
+    """Seeding each point's first Newton solve with its projection onto the mesh before it moved (ICP's
+    next round) changes nothing but the work: the same faces, distances and ξ as a fresh projection."""
+    pts = shell_points[0][:3000]
+    g = torch.Generator().manual_seed(5)
+    moved = shell.with_params(shell.params + 0.02 * torch.randn(shell.params.shape, generator=g, dtype=F64))
+    cold = project_to_faces(moved, pts, "skin")
+    warm = project_to_faces(moved, pts, "skin", start=_take(shell_projection, 3000))
+    torch.testing.assert_close(warm.distance, cold.distance, rtol=0, atol=1e-10)
+    torch.testing.assert_close(warm.points_on_surface, cold.points_on_surface, rtol=0, atol=1e-9)
+    assert bool((warm.on_boundary == cold.on_boundary).all())
+    with pytest.raises(MeshError, match="start has"):
+        project_to_faces(moved, pts[:10], "skin", start=_take(shell_projection, 3000))
+
+
+def _take(pr, n):
+    return type(pr)(*(t[:n] for t in pr))
+
+
 def test_brute_force_seed_agrees(shell, shell_points, shell_projection):
     pts = shell_points[0][:1000]
     pr = project_to_faces(shell, pts, "skin", seed="brute")
@@ -260,6 +279,9 @@ def test_box_face_group_boundary(dtype, tol):
     torch.testing.assert_close(pr.distance, ref, **tol)
     torch.testing.assert_close(pr.normal, torch.tensor([[0, 0, 1.0]], dtype=dtype).expand(5, 3), **tol)
     assert pr.distance.dtype == dtype and bool((pr.faces == 6).all())
+    # Beyond an edge the tangent is that edge's (x = 1: along y; y = 0: along x); none inside or at a corner.
+    expect = torch.tensor([[0, 0, 0], [0, 0, 0], [0, 1, 0], [1, 0, 0], [0, 0, 0.0]], dtype=dtype)
+    torch.testing.assert_close(pr.edge_tangent.abs(), expect, **tol)
 
 
 def test_edge_walk_reaches_other_faces():
