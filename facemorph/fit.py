@@ -183,21 +183,25 @@ def _metric(proj, sliding: float) -> Tensor:
     return torch.where(proj.on_boundary[..., None, None], edge, inside)
 
 
-def _volume_jacobian_rows(ref: HermiteMesh, u: Tensor) -> Tensor:
-    """∂J/∂X_e ``(E, G, 3, L)`` at the 5-point Gauss points: ∂J/∂X[l, c] = Σ_i cof(∂x/∂ξ)[c, i] ∂B_l/∂ξ_i."""
+def _volume_jacobian_rows(ref: HermiteMesh, u: Tensor, dofs: Tensor | None = None) -> Tensor:
+    """∂J/∂X_e ``(E, G, 3, L)`` at the 5-point Gauss points: ∂J/∂X[l, c] = Σ_i cof(∂x/∂ξ)[c, i] ∂B_l/∂ξ_i
+    (over the local DOFs ``dofs``, default all)."""
     dB, _ = ref._gauss_first(5)  # (G, 3, L)
-    Jm = gauss_dx_dxi(dB, ref.element_dofs(u))  # (E, G, 3, 3)
+    if dofs is not None:
+        dB = dB.index_select(-1, dofs)
+    Jm = gauss_dx_dxi(dB, ref.element_dofs(u, dofs))  # (E, G, 3, 3)
     cof = torch.linalg.det(Jm)[..., None, None] * torch.linalg.inv(Jm).transpose(-1, -2)
     return cof @ dB  # (E, G, 3, L): [c, l]
 
 
-def _volume_gauss_newton(ref: HermiteMesh, u0: Tensor, J0: Tensor, gw: Tensor, V0: Tensor, k_local: float, k_global: float) -> Tensor:
+def _volume_gauss_newton(ref: HermiteMesh, u0: Tensor, J0: Tensor, gw: Tensor, V0: Tensor, k_local: float, k_global: float,
+                         dofs: Tensor | None = None) -> Tensor:
     """Element blocks ``(E, L, L)`` of the Gauss–Newton Hessian of the volume terms (coordinates averaged).
 
     The global term's coupling between elements is dropped (only its element-local part is kept): this is a
     preconditioner, not the Hessian. One batched matmul per element (the rows weighted by √c).
     """
-    dJ = _volume_jacobian_rows(ref, u0)  # (E, G, 3, L)
+    dJ = _volume_jacobian_rows(ref, u0, dofs)  # (E, G, 3, L)
     E, G, _, L = dJ.shape
     c_loc = 2 * k_local * gw / (J0 * V0) / 3  # local term Σ_g k w_g (J_g − J0_g)² / (J0_g V0), coordinates averaged
     A = (dJ * c_loc.sqrt()[..., None, None]).reshape(E, G * 3, L)
@@ -208,10 +212,11 @@ def _volume_gauss_newton(ref: HermiteMesh, u0: Tensor, J0: Tensor, gw: Tensor, V
     return H
 
 
-def _volume_gauss_newton_full(ref: HermiteMesh, u: Tensor, J0: Tensor, gw: Tensor, V0: Tensor, k_local: float) -> Tensor:
+def _volume_gauss_newton_full(ref: HermiteMesh, u: Tensor, J0: Tensor, gw: Tensor, V0: Tensor, k_local: float,
+                              dofs: Tensor | None = None) -> Tensor:
     """Element blocks ``(E, L·3, L·3)`` of the local volume term's Gauss–Newton Hessian at ``u``, coordinates
     coupled (the incompressible motions, e.g. stretch in x with contraction in y, live in that coupling)."""
-    dJ = _volume_jacobian_rows(ref, u).transpose(-1, -2).flatten(-2)  # (E, G, L·3), rows (l, c)
+    dJ = _volume_jacobian_rows(ref, u, dofs).transpose(-1, -2).flatten(-2)  # (E, G, L·3), rows (l, c)
     c_loc = 2 * k_local * gw / (J0 * V0)  # (E, G)
     A = dJ * c_loc.sqrt()[..., None]
     return A.transpose(1, 2) @ A
@@ -225,28 +230,33 @@ def _global_volume_gradient(ref: HermiteMesh, u: Tensor, gw: Tensor, V0: Tensor)
     return g / V0
 
 
-def _full_plan(ref: HermiteMesh, free: Tensor) -> dict[str, Tensor]:
-    """Where each local pair (l, m) of the element blocks lands in the dense matrix over the free rows: fixed
-    by the mesh, built once per fit. A pair's 3 × 3 coordinate block then goes to rows ``3·r + c`` (``r``
-    the free row's position, ``c`` the coordinate: row-major like ``u[free]``)."""
-    E, L, J = ref.dof_index.shape
+def _full_plan(ref: HermiteMesh, free: Tensor, dofs: Tensor | None = None) -> dict[str, Tensor]:
+    """Where each local pair (l, m) of the element blocks (over the local DOFs ``dofs``, default all) lands
+    in the dense matrix over the free rows: fixed by the mesh, built once per fit. A pair's 3 × 3 coordinate
+    block then goes to rows ``3·r + c`` (``r`` the free row's position, ``c`` the coordinate: row-major like
+    ``u[free]``)."""
+    idx, coef = ref.dof_index, ref.dof_coef
+    if dofs is not None:
+        idx, coef = idx.index_select(1, dofs), coef.index_select(1, dofs)
+    E, L, J = idx.shape
     dev = ref.device
     nf = len(free)
     pos = torch.full((ref.n_params,), -1, dtype=torch.long, device=dev)
     pos[free] = torch.arange(nf, device=dev)
-    prow = pos[ref.dof_index]  # (E, L, J)
+    prow = pos[idx]  # (E, L, J)
     flat = torch.arange(E * L * L, device=dev).reshape(E, L, L)
     src, dst, val = [], [], []
     for j in range(J):
         for k in range(J):
-            c = ref.dof_coef[:, :, j, None] * ref.dof_coef[:, None, :, k]
+            c = coef[:, :, j, None] * coef[:, None, :, k]
             pr, pc = prow[:, :, j, None], prow[:, None, :, k]
             keep = (c != 0) & (pr >= 0) & (pc >= 0)
             src.append(flat[keep])
             dst.append((pr * nf + pc).expand_as(keep)[keep])
             val.append(c[keep])
     ff = (3 * free[:, None] + torch.arange(3, device=dev)).reshape(-1)
-    return {"src": torch.cat(src), "dst": torch.cat(dst), "coef": torch.cat(val), "nf": torch.tensor(nf), "ff": ff}
+    return {"src": torch.cat(src), "dst": torch.cat(dst), "coef": torch.cat(val), "nf": torch.tensor(nf), "ff": ff,
+            "L": torch.tensor(L)}
 
 
 def _dense(plan: dict[str, Tensor], blk: Tensor) -> Tensor:
@@ -275,7 +285,7 @@ def _full_preconditioner(
     ``None`` if the matrix is not positive definite even with a diagonal shift (the caller falls back to
     node blocks).
     """
-    E, L = ref.dof_index.shape[:2]
+    E, L = Hq.shape[0], int(plan["L"])
     dev, dt = Hq.device, Hq.dtype
     if Hq.shape[-1] != 3 * L:
         Hq = (Hq[:, :, None, :, None] * torch.eye(3, dtype=dt, device=dev)[None, None, :, None, :]).reshape(E, 3 * L, 3 * L)
@@ -411,7 +421,7 @@ def _pad(rows: Sequence[Tensor | None], n: int, width: tuple[int, ...], fill, dt
 def _per_subject_mean(q: ElementQuadratic, wsum: Tensor) -> ElementQuadratic:
     """A batched sum form ``(B, ...)`` divided by each subject's total weight: a weighted mean (mm²)."""
     s = 1.0 / wsum.clamp_min(1e-300)
-    return ElementQuadratic(q.H * s[:, None, None, None], q.b * s[:, None, None, None], q.c * s, 1.0)
+    return ElementQuadratic(q.H * s[:, None, None, None], q.b * s[:, None, None, None], q.c * s, 1.0, None, q.dofs)
 
 
 def fit_surfaces(
@@ -503,10 +513,12 @@ def fit_surfaces(
         u_start[b] = u0.index_copy(0, free, init[free])
         ref.with_params(u_start[b]).check_inverted(opts.check_samples)
     J0, gw, V0 = reference_jacobians(ref)
-    smooth = smoothing_term(ref, faces, opts.alpha, opts.beta)
+    # Forms over the mesh's live local DOFs: without cross derivatives half of a tricubic element's are zero.
+    live = ref.live_dofs()
+    smooth = smoothing_term(ref, faces, opts.alpha, opts.beta, dofs=live)
     if opts.volume_smoothing:
         smooth = (
-            smooth.unshifted(ref) + volume_smoothing_term(ref, opts.volume_smoothing, opts.volume_smoothing).unshifted(ref)
+            smooth.unshifted(ref) + volume_smoothing_term(ref, opts.volume_smoothing, opts.volume_smoothing, dofs=live).unshifted(ref)
         )
     attach = None
     if any(a is not None for a in attachments):
@@ -515,7 +527,7 @@ def fit_surfaces(
         axi = _pad([None if a is None else a[1] for a in attachments], A, (3,), 0.5, dtype, dev)
         at = _pad([None if a is None else a[2] for a in attachments], A, (3,), 0.0, dtype, dev)
         aw = _pad([None if a is None else torch.ones(len(a[0])) for a in attachments], A, (), 0.0, dtype, dev)
-        q = quadratic_from_points(ref, ae, axi, at, aw)
+        q = quadratic_from_points(ref, ae, axi, at, aw, dofs=live)
         attach = _per_subject_mean(q, aw.sum(-1) / opts.attachment_weight)
 
     # Preconditioning: L-BFGS works on y with u_free = u_round_free + S y per subject, S S^T ≈ H⁻¹ for the
@@ -524,7 +536,7 @@ def fit_surfaces(
     # value and derivatives are strongly coupled and differ in scale by element sizes, and the volume
     # term couples coordinates and neighbouring nodes; without this the inner solves crawl.
     use_full = opts.preconditioner == "full" or (opts.preconditioner == "auto" and 3 * len(free) <= opts.full_limit)
-    plan = _full_plan(ref, free) if use_full else None
+    plan = _full_plan(ref, free, live) if use_full else None
     pre: dict[str, Tensor] = {}
 
     def one_preconditioner(quads: list[ElementQuadratic], u: Tensor, node: bool = False) -> dict[str, Tensor]:
@@ -532,7 +544,7 @@ def fit_surfaces(
         # coordinate's mean block (E, L, L) for node blocks.
         if use_full and not node:
             Hq = sum(2 * q.scale * (q.coupled_hessian() if any(p.coupled for p in quads) else q.H) for q in quads)
-            Hv = _volume_gauss_newton_full(ref, u, J0, gw, V0, opts.volume_local) if opts.volume_local else None
+            Hv = _volume_gauss_newton_full(ref, u, J0, gw, V0, opts.volume_local, live) if opts.volume_local else None
             gv = _global_volume_gradient(ref, u, gw, V0) * math.sqrt(2 * opts.volume_global) if opts.volume_global else None
             full = _full_preconditioner(ref, plan, Hq, Hv, gv)
             if full is not None:
@@ -540,15 +552,20 @@ def fit_surfaces(
             log.warning("full preconditioner not positive definite: using node blocks")
         H = sum(2 * q.scale * q.coordinate_mean() for q in quads)
         if opts.volume_local or opts.volume_global:
-            H = H + _volume_gauss_newton(ref, u, J0, gw, V0, opts.volume_local, opts.volume_global)
+            H = H + _volume_gauss_newton(ref, u, J0, gw, V0, opts.volume_local, opts.volume_global, live)
+        if live is not None:  # node blocks need every local DOF (their node-label layout)
+            L = ref.n_local
+            Hfull = H.new_zeros(H.shape[0], L, L)
+            Hfull[:, live[:, None], live[None, :]] = H
+            H = Hfull
         return _node_block_preconditioner(ref, free, H)
 
     def set_preconditioner(data: ElementQuadratic, u: Tensor) -> None:
         quads = []
         for b in range(B):
-            qb = [ElementQuadratic(data.H[b], data.b[b], data.c[b]), smooth]
+            qb = [ElementQuadratic(data.H[b], data.b[b], data.c[b], dofs=live), smooth]
             if attach is not None:
-                qb.append(ElementQuadratic(attach.H[b], attach.b[b], attach.c[b]))
+                qb.append(ElementQuadratic(attach.H[b], attach.b[b], attach.c[b], dofs=live))
             quads.append(qb)
         parts = [one_preconditioner(quads[b], u[b]) for b in range(B)]
         if any("U" in p_ for p_ in parts) and not all("U" in p_ for p_ in parts):
@@ -583,14 +600,14 @@ def fit_surfaces(
         f = quad(ref, u) if isinstance(quad, ElementQuadratic) else quad
         rmin = None
         if opts.volume_global or opts.volume_local:
-            g, l, rmin = volume_terms(ref, u, J0, gw, V0, with_min=True)
+            g, l, rmin = volume_terms(ref, u, J0, gw, V0, with_min=True, dofs=live)
             f = f + opts.volume_global * g + opts.volume_local * l
         return (f, rmin) if with_min else f
 
     def terms(u: Tensor, data: ElementQuadratic) -> dict[str, Tensor]:
         out = {"data": data(ref, u), "smoothing": smooth(ref, u)}
         if opts.volume_global or opts.volume_local:
-            g, l = volume_terms(ref, u, J0, gw, V0)
+            g, l = volume_terms(ref, u, J0, gw, V0, dofs=live)
             out["volume_global"] = opts.volume_global * g
             out["volume_local"] = opts.volume_local * l
         if attach is not None:
@@ -628,11 +645,11 @@ def fit_surfaces(
     for outer in range(opts.max_outer):
         t_it = time.perf_counter()
         metric = _metric(proj, opts.sliding) if opts.sliding < 1 else None
-        data = _per_subject_mean(quadratic_from_points(ref, proj.elements, proj.xi, pts, w, metric=metric), w.sum(-1))
+        data = _per_subject_mean(quadratic_from_points(ref, proj.elements, proj.xi, pts, w, metric=metric, dofs=live), w.sum(-1))
         # All quadratic terms merged into one form for the inner solve (terms stay separate for reporting).
         quad = data + smooth_u + attach if attach is not None else data + smooth_u
         # One subject: evaluate without the batch dimension (the unbatched kernels are ~20 % faster).
-        quad1 = ElementQuadratic(quad.H[0], quad.b[0], quad.c[0]) if B == 1 else quad
+        quad1 = ElementQuadratic(quad.H[0], quad.b[0], quad.c[0], dofs=live) if B == 1 else quad
 
         def inner(base: Tensor, act: Tensor, max_iter: int) -> tuple[Tensor, object]:
             """L-BFGS from ``base`` on variables preconditioned at ``base``; returns the parameters and info."""

@@ -298,14 +298,27 @@ class HermiteMesh:
         return idx
 
     # ------------------------------------------------------------------ DOF map
-    def element_dofs(self, params: Tensor | None = None) -> Tensor:
-        """Element-local DOFs ``(..., E, L, 3)`` from the DOF map."""
+    def element_dofs(self, params: Tensor | None = None, dofs: Tensor | None = None) -> Tensor:
+        """Element-local DOFs ``(..., E, L, 3)`` from the DOF map; with ``dofs`` only those local DOFs
+        ``(..., E, len(dofs), 3)`` (e.g. :meth:`live_dofs`)."""
         u = self.params if params is None else params
+        idx, coef = self.dof_index, self.dof_coef
+        if dofs is not None:
+            idx, coef = idx.index_select(1, dofs), coef.index_select(1, dofs)
         # index_select (backward: index_add) is much faster than advanced indexing under autograd.
-        g = u.index_select(-2, self.dof_index.reshape(-1)).reshape(*u.shape[:-2], *self.dof_index.shape, 3)
-        if self.dof_index.shape[-1] == 1:
-            return g[..., 0, :] * self.dof_coef
-        return (g * self.dof_coef[..., None]).sum(-2)
+        g = u.index_select(-2, idx.reshape(-1)).reshape(*u.shape[:-2], *idx.shape, 3)
+        if idx.shape[-1] == 1:
+            return g[..., 0, :] * coef
+        return (g * coef[..., None]).sum(-2)
+
+    def live_dofs(self) -> Tensor | None:
+        """Indices of the local DOFs that some element maps to a parameter ``(L',)``, or ``None`` when all
+        are. A mesh without cross derivatives (as scaffoldmaker's) has half its tricubic local DOFs identically
+        zero: forms restricted to the live ones (``dofs=`` in :mod:`facemorph.objective`) cost 2–4× less."""
+        live = (self.dof_coef != 0).any(-1).any(0)  # (L,)
+        if bool(live.all()):
+            return None
+        return torch.nonzero(live).reshape(-1)
 
     def dof_matrix(self) -> Tensor:
         """The element DOF map as one sparse COO matrix ``(E*L, P)``: ``X_e.reshape(-1, 3) = M @ u``."""

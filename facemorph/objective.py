@@ -60,6 +60,8 @@ class ElementQuadratic:
     add (the separable one is expanded as ``H ⊗ I₃``).
 
     ``u0``, when set, shifts the form to act on ``u − u0`` (the smoothing term acts on displacements).
+    ``dofs``, when set, restricts ``X_e`` to those local DOFs (``L = len(dofs)``): a mesh's identically zero
+    local DOFs need no rows.
     """
 
     H: Tensor
@@ -67,6 +69,7 @@ class ElementQuadratic:
     c: Tensor
     scale: float = 1.0
     u0: Tensor | None = None
+    dofs: Tensor | None = None  # the local DOFs the blocks act on (all when None): see HermiteMesh.live_dofs
 
     @property
     def coupled(self) -> bool:
@@ -80,7 +83,7 @@ class ElementQuadratic:
         return self.H @ X
 
     def __call__(self, mesh: HermiteMesh, u: Tensor) -> Tensor:
-        X = mesh.element_dofs(u if self.u0 is None else u - self.u0)
+        X = mesh.element_dofs(u if self.u0 is None else u - self.u0, self.dofs)
         # One batched matmul: tr(Xᵀ H X) − 2 tr(Xᵀ b) = Σ X ⊙ (H X − 2 b).
         return self.scale * ((X * (self._apply(X) - 2 * self.b)).sum((-1, -2, -3)) + self.c)
 
@@ -88,9 +91,11 @@ class ElementQuadratic:
         """The same form acting on ``u`` directly: (u − u₀)ᵀH(u − u₀) = uᵀHu − 2uᵀ(H u₀) + u₀ᵀH u₀."""
         if self.u0 is None:
             return self
-        X0 = mesh.element_dofs(self.u0)
+        X0 = mesh.element_dofs(self.u0, self.dofs)
         HX0 = self._apply(X0)
-        return ElementQuadratic(self.H, self.b + HX0, self.c + (X0 * (HX0 + 2 * self.b)).sum((-1, -2, -3)), self.scale)
+        return ElementQuadratic(
+            self.H, self.b + HX0, self.c + (X0 * (HX0 + 2 * self.b)).sum((-1, -2, -3)), self.scale, None, self.dofs
+        )
 
     def coupled_hessian(self) -> Tensor:
         """``H`` as coupled blocks ``(..., E, 3L, 3L)`` (``H ⊗ I₃`` for a separable form); scale not applied."""
@@ -112,11 +117,22 @@ class ElementQuadratic:
         """Sum of two forms (shifts, if any, are folded in first; needs no mesh when neither is shifted)."""
         if self.u0 is not None or other.u0 is not None:
             raise ValueError("add shifted forms via .unshifted(mesh) first")
+        if not _same_dofs(self.dofs, other.dofs):
+            raise ValueError("forms over different local DOFs do not add")
         if self.coupled or other.coupled:
             H = self.scale * self.coupled_hessian() + other.scale * other.coupled_hessian()
         else:
             H = self.scale * self.H + other.scale * other.H
-        return ElementQuadratic(H, self.scale * self.b + other.scale * other.b, self.scale * self.c + other.scale * other.c, 1.0)
+        return ElementQuadratic(
+            H, self.scale * self.b + other.scale * other.b, self.scale * self.c + other.scale * other.c, 1.0, None,
+            self.dofs,
+        )
+
+
+def _same_dofs(a: Tensor | None, b: Tensor | None) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    return a.shape == b.shape and bool((a == b).all())
 
 
 #: The 6 coordinate pairs c ≤ d of a symmetric 3 × 3 metric, and the pair of each (c, d).
@@ -134,6 +150,7 @@ def quadratic_from_points(
     derivs: Sequence[Sequence[int]] | None = None,
     chunk: int = 4096,
     metric: Tensor | None = None,
+    dofs: Tensor | None = None,
 ) -> ElementQuadratic:
     """Accumulate ``Σ_n w_n ‖∂^a x(e_n, ξ_n) − t_n‖²`` into element blocks.
 
@@ -145,6 +162,7 @@ def quadratic_from_points(
         metric: optional ``(..., N, 3, 3)`` symmetric positive semi-definite matrices ``G_n``: the residual
             ``r_n = x − t_n`` is measured as ``r_nᵀ G_n r_n`` instead of ``‖r_n‖²`` (positions only). The
             result is then a coupled form (see :class:`ElementQuadratic`).
+        dofs: optional local DOFs to build the blocks over (see :meth:`HermiteMesh.live_dofs`).
 
     Returns:
         an :class:`ElementQuadratic` with ``scale = 1``: the plain weighted *sum*.
@@ -178,7 +196,7 @@ def quadratic_from_points(
             raise MeshError(f"metric must be (..., N, 3, 3) for position rows, got {tuple(G.shape)} with {M} row kinds")
         if not bool(torch.isfinite(G).all()):
             raise MeshError("metric must be finite (NaN or inf found)")
-    E, L = mesh.n_elements, mesh.n_local
+    E, L = mesh.n_elements, (mesh.n_local if dofs is None else len(dofs))
     nb = int(np.prod(batch)) if len(batch) else 1
     eb = elements.reshape(nb, N)
     xb, tb, wb = xi.reshape(nb, N, -1), t.reshape(nb, N, M, 3), w.reshape(nb, N, M)
@@ -211,7 +229,7 @@ def quadratic_from_points(
         ks = key_all[order]
         start = torch.cumsum(counts, 0) - counts
         slot = torch.arange(len(ks), device=dev) - start[ks]
-        B = hermite.tensor_basis(mesh.basis, xb.reshape(-1, xb.shape[-1])[order], derivs)  # (nb·N, M, L)
+        B = _basis(mesh, xb.reshape(-1, xb.shape[-1])[order], derivs, dofs)  # (nb·N, M, L)
         Bp = torch.zeros(nb * E, n_max, M, L, dtype=dt, device=dev)
         Bp[ks, slot] = B
         Wp = torch.zeros(nb * E, n_max, M, dtype=dt, device=dev)
@@ -226,19 +244,24 @@ def quadratic_from_points(
         BWf = (Bp * Wp[..., None]).reshape(nb * E, n_max * M, L)
         H = outer(BWf, Bf, Gp)
         b = BWf.transpose(1, 2) @ Tp.reshape(nb * E, n_max * M, 3)
-        return ElementQuadratic(H.reshape(*batch, E, W, W), b.reshape(*batch, E, L, 3), c.reshape(batch))
+        return ElementQuadratic(H.reshape(*batch, E, W, W), b.reshape(*batch, E, L, 3), c.reshape(batch), dofs=dofs)
     H = torch.zeros(nb * E, W, W, dtype=dt, device=dev)
     b = torch.zeros(nb * E, L, 3, dtype=dt, device=dev)
     step = chunk if Gb is None else max(1, chunk // 9)
     for s in range(0, N, step):
-        B = hermite.tensor_basis(mesh.basis, xb[:, s : s + step], derivs)  # (nb, n, M, L)
+        B = _basis(mesh, xb[:, s : s + step], derivs, dofs)  # (nb, n, M, L)
         Bw = B * wb[:, s : s + step, :, None]
         key = (eb[:, s : s + step] + offs).reshape(-1)
         g = None if Gb is None else Gb[:, s : s + step, None]  # (nb, n, 1, 3, 3)
         Ho = outer(Bw.reshape(-1, M, L), B.reshape(-1, M, L), None if g is None else g.reshape(-1, 1, 3, 3))
         H.index_add_(0, key, Ho)
         b.index_add_(0, key, torch.einsum("bnml,bnmc->bnlc", Bw, rhs[:, s : s + step]).reshape(-1, L, 3))
-    return ElementQuadratic(H.reshape(*batch, E, W, W), b.reshape(*batch, E, L, 3), c.reshape(batch))
+    return ElementQuadratic(H.reshape(*batch, E, W, W), b.reshape(*batch, E, L, 3), c.reshape(batch), dofs=dofs)
+
+
+def _basis(mesh: HermiteMesh, xi: Tensor, derivs, dofs: Tensor | None) -> Tensor:
+    B = hermite.tensor_basis(mesh.basis, xi, derivs)
+    return B if dofs is None else B.index_select(-1, dofs)
 
 
 #: Robust losses for iteratively reweighted least squares: weight w(r) = ρ'(r²) for residual r / scale.
@@ -287,6 +310,7 @@ def smoothing_term(
     beta: Sequence[float] = (1.0, 1.0, 1.0),
     order: int = 4,
     reference: Tensor | None = None,
+    dofs: Tensor | None = None,
 ) -> ElementQuadratic:
     """F_S (paper eq. 2): Sobolev norm of the displacement Δx = x(u) − x(u₀) over fitting faces.
 
@@ -294,7 +318,7 @@ def smoothing_term(
     in the face's two ξ directions (u, v), by an ``order``-point Gauss rule per direction (exact for the
     quadratic integrand of a cubic face at order 4). ``faces`` are ``(F, 2)`` rows ``(element, face)``; for a
     volume version pass every element's faces or use ξ₃ too (not implemented here). Returns a form shifted
-    by ``reference`` (default: the mesh's current parameters).
+    by ``reference`` (default: the mesh's current parameters), over the local DOFs ``dofs`` (default all).
     """
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 2)
     if len(faces) == 0:
@@ -303,7 +327,7 @@ def smoothing_term(
     a1, a2 = alpha
     b11, b12, b22 = beta
     wts = torch.tensor([a1, a2, b11, 2 * b12, b22], dtype=mesh.dtype, device=mesh.device)
-    E, L = mesh.n_elements, mesh.n_local
+    E, L = mesh.n_elements, (mesh.n_local if dofs is None else len(dofs))
     H = torch.zeros(E, L, L, dtype=mesh.dtype, device=mesh.device)
     for fnum in np.unique(faces[:, 1]):
         sel = np.nonzero(faces[:, 1] == fnum)[0]
@@ -322,17 +346,17 @@ def smoothing_term(
         derivs = [mi(u=1), mi(v=1), mi(u=2), mi(u=1, v=1), mi(v=2)]
         # The integral is over ξ, so every face with this number has the same block: one face's rule.
         _, xi_f = mesh.face_points(faces[sel[:1]], pts)
-        Hf = _gram(mesh, xi_f, derivs, w[:, None] * wts[None] / len(faces))
+        Hf = _gram(mesh, xi_f, derivs, w[:, None] * wts[None] / len(faces), dofs)
         el = torch.as_tensor(faces[sel, 0], device=mesh.device)
         H.index_add_(0, el, Hf.expand(len(sel), L, L))
     zero = torch.zeros(E, L, 3, dtype=mesh.dtype, device=mesh.device)
     return ElementQuadratic(H, zero, torch.zeros((), dtype=mesh.dtype, device=mesh.device), 1.0,
-                            (mesh.params if reference is None else reference).detach())
+                            (mesh.params if reference is None else reference).detach(), dofs)
 
 
-def _gram(mesh: HermiteMesh, xi: Tensor, derivs: Sequence[Sequence[int]], w: Tensor) -> Tensor:
+def _gram(mesh: HermiteMesh, xi: Tensor, derivs: Sequence[Sequence[int]], w: Tensor, dofs: Tensor | None) -> Tensor:
     """``Σ_g Σ_m w[g, m] ∂^{a_m}B(ξ_g) ∂^{a_m}B(ξ_g)ᵀ`` ``(L, L)``: one element's block of a ξ-space integral."""
-    B = hermite.tensor_basis(mesh.basis, xi, derivs)  # (G, M, L)
+    B = _basis(mesh, xi, derivs, dofs)  # (G, M, L)
     Bw = (B * w[..., None]).reshape(-1, B.shape[-1])
     return Bw.transpose(0, 1) @ B.reshape(-1, B.shape[-1])
 
@@ -343,6 +367,7 @@ def volume_smoothing_term(
     beta: float = 1.0,
     order: int = 4,
     reference: Tensor | None = None,
+    dofs: Tensor | None = None,
 ) -> ElementQuadratic:
     """F_S over the volume: ``(1/E) Σ_e ∫ α Σ_i ‖Δx,i‖² + β Σ_ij ‖Δx,ij‖² dξ`` (all ξ directions, mixed second
     derivatives counted twice as in the full Hessian norm). Regularises parts of the mesh that no data
@@ -362,26 +387,30 @@ def volume_smoothing_term(
             a[j] += 1
             derivs.append(tuple(a))
             wts.append(beta * (1 if i == j else 2))
-    E, L = mesh.n_elements, mesh.n_local
+    E, L = mesh.n_elements, (mesh.n_local if dofs is None else len(dofs))
     # A ξ-space integral: every element has the same block (its DOF map carries the element's geometry).
     ww = w[:, None] * torch.tensor(wts, dtype=mesh.dtype, device=mesh.device)[None] / E
-    H = _gram(mesh, pts, derivs, ww).expand(E, L, L).contiguous()
+    H = _gram(mesh, pts, derivs, ww, dofs).expand(E, L, L).contiguous()
     zero = torch.zeros(E, L, 3, dtype=mesh.dtype, device=mesh.device)
     return ElementQuadratic(H, zero, torch.zeros((), dtype=mesh.dtype, device=mesh.device), 1.0,
-                            (mesh.params if reference is None else reference).detach())
+                            (mesh.params if reference is None else reference).detach(), dofs)
 
 
-def _gauss_jacobians(mesh: HermiteMesh, u: Tensor, order: int) -> tuple[Tensor, Tensor]:
+def _gauss_jacobians(mesh: HermiteMesh, u: Tensor, order: int, dofs: Tensor | None = None) -> tuple[Tensor, Tensor]:
     dB, w = mesh._gauss_first(order)  # (G, 3, L), (G,)
-    return det3(gauss_dx_dxi(dB, mesh.element_dofs(u))), w  # (..., E, G)
+    if dofs is not None:
+        dB = dB.index_select(-1, dofs)
+    return det3(gauss_dx_dxi(dB, mesh.element_dofs(u, dofs))), w  # (..., E, G)
 
 
 def volume_terms(
-    mesh: HermiteMesh, u: Tensor, J0: Tensor, w: Tensor, V0: Tensor, order: int = 5, with_min: bool = False
+    mesh: HermiteMesh, u: Tensor, J0: Tensor, w: Tensor, V0: Tensor, order: int = 5, with_min: bool = False,
+    dofs: Tensor | None = None,
 ) -> tuple[Tensor, ...]:
     """Both volume penalties at once: global ((V − V₀)/V₀)² and local ∫(J/J₀ − 1)² dV₀ / V₀ (dimensionless);
-    with ``with_min`` also the smallest J/J₀ at the Gauss points ``(...)`` (detached; ≤ 0: folded)."""
-    J, _ = _gauss_jacobians(mesh, u, order)
+    with ``with_min`` also the smallest J/J₀ at the Gauss points ``(...)`` (detached; ≤ 0: folded). ``dofs``:
+    the mesh's live local DOFs (:meth:`HermiteMesh.live_dofs`), the same values at less cost."""
+    J, _ = _gauss_jacobians(mesh, u, order, dofs)
     V = (J * w).sum((-1, -2))
     r = J / J0
     glob = ((V - V0) / V0) ** 2

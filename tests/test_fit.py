@@ -237,3 +237,28 @@ def test_lbfgs_refuses_a_jump_into_a_fold_but_not_a_crossing_at_its_edge():
     assert 0 < float(one) < 2  # the unit step (to x = 6) was refused
     many, info = lbfgs(fun, x0, max_iter=50, tol=1e-20)
     assert float(many) == pytest.approx(3.0, abs=1e-8) and int(info.iterations[0]) > 1
+
+
+def test_forms_over_live_local_dofs_equal_the_full_ones(monkeypatch):
+    """A mesh without cross derivatives (as scaffoldmaker writes) has half of its tricubic local DOFs mapped
+    with coefficient 0; the fit builds its forms over the live ones only, with the same result."""
+    from facemorph import hermite
+    from facemorph.builders import shell_mesh
+    from facemorph.mesh import HermiteMesh
+
+    m = shell_mesh((4, 3, 1))
+    cross = torch.tensor([sum(k) >= 2 for k in hermite.label_multi_indices(m.basis)] * 8)
+    coef = m.dof_coef.clone()
+    coef[:, cross] = 0
+    plain = HermiteMesh(m.params, m.basis, m.dof_index, coef, m.element_nodes, m.node_ids, m.param_node,
+                        m.param_label, m.param_version, m.element_ids, m.groups)
+    assert m.live_dofs() is None and plain.live_dofs().tolist() == torch.nonzero(~cross).reshape(-1).tolist()
+    case = make_case("cheek", plain, n_points=1200, seed=4, n_attachments=10)
+    for sliding in (1.0, 0.3):
+        opts = FitOptions(max_outer=2, tol=0.0, sliding=sliding)
+        live = fit_surface(case.mesh, case.points, opts, attachments=case.attachments)
+        with monkeypatch.context() as mp:
+            mp.setattr(HermiteMesh, "live_dofs", lambda self: None)
+            full = fit_surface(case.mesh, case.points, opts, attachments=case.attachments)
+        torch.testing.assert_close(live.mesh.params, full.mesh.params, rtol=0, atol=1e-8)
+        assert live.metrics["rms_final"] == pytest.approx(full.metrics["rms_final"], rel=1e-9)
