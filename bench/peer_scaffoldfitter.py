@@ -97,7 +97,7 @@ SF_SETTINGS = {
 }
 
 #: facemorph FitOptions passed explicitly (everything else is the default; reasons in the docstring).
-FM_OPTIONS = {"exclude_boundary": False, "tol": 1e-3}
+FM_OPTIONS = {"exclude_boundary": False, "tol": 1e-3, "sliding": 0.3, "alpha": (1e-5, 1e-5), "beta": (1e-5, 1e-5, 1e-5)}
 
 
 # ---------------------------------------------------------------------------------------------- the problem

@@ -255,24 +255,38 @@ def _full_plan(ref: HermiteMesh, free: Tensor, dofs: Tensor | None = None) -> di
             dst.append((pr * nf + pc).expand_as(keep)[keep])
             val.append(c[keep])
     ff = (3 * free[:, None] + torch.arange(3, device=dev)).reshape(-1)
-    return {"src": torch.cat(src), "dst": torch.cat(dst), "coef": torch.cat(val), "nf": torch.tensor(nf), "ff": ff,
+    src_t = torch.cat(src)
+    # Flat positions of each kept pair's 3 × 3 block in (E, L·3, L·3) blocks: entry (e, (l, c), (m, d)).
+    e, lm = src_t // (L * L), src_t % (L * L)
+    c, d = torch.arange(3, device=dev).repeat_interleave(3), torch.arange(3, device=dev).repeat(3)
+    rows = (e * L + lm // L)[:, None] * 3 + c
+    gather = (rows * (3 * L) + (lm % L)[:, None] * 3 + d).reshape(-1)
+    return {"gather": gather, "dst": torch.cat(dst), "coef": torch.cat(val), "nf": torch.tensor(nf), "ff": ff,
             "L": torch.tensor(L)}
 
 
 def _dense(plan: dict[str, Tensor], blk: Tensor) -> Tensor:
     """The dense ``(3·nf, 3·nf)`` matrix of element blocks ``(E, L·3, L·3)`` (rows ``(l, c)``) over the free
     unknowns: each local pair's 3 × 3 block scattered once (:func:`_full_plan`)."""
-    E, W, _ = blk.shape
-    L = W // 3
     nf = int(plan["nf"])
-    pairs = blk.reshape(E, L, 3, L, 3).permute(0, 1, 3, 2, 4).reshape(E * L * L, 9)
+    pairs = blk.reshape(-1).index_select(0, plan["gather"]).reshape(-1, 9)  # only the kept pairs
     D = torch.zeros(nf * nf, 9, dtype=blk.dtype, device=blk.device)
-    D.index_add_(0, plan["dst"], pairs[plan["src"]] * plan["coef"][:, None])
+    D.index_add_(0, plan["dst"], pairs * plan["coef"][:, None])
     return D.reshape(nf, nf, 3, 3).permute(0, 2, 1, 3).reshape(3 * nf, 3 * nf)
 
 
+def _dense_quadratic(plan: dict[str, Tensor], Hq: Tensor) -> Tensor:
+    """The dense Hessian of the quadratic terms from their blocks ``(E, L, L)`` (separable) or coupled."""
+    E, L = Hq.shape[0], int(plan["L"])
+    if Hq.shape[-1] != 3 * L:
+        eye = torch.eye(3, dtype=Hq.dtype, device=Hq.device)
+        Hq = (Hq[:, :, None, :, None] * eye[None, None, :, None, :]).reshape(E, 3 * L, 3 * L)
+    return _dense(plan, Hq)
+
+
 def _full_preconditioner(
-    ref: HermiteMesh, plan: dict[str, Tensor], Hq: Tensor, Hv: Tensor | None, gvol: Tensor | None
+    ref: HermiteMesh, plan: dict[str, Tensor], Hq: Tensor | None, Hv: Tensor | None, gvol: Tensor | None,
+    Hq_dense: Tensor | None = None,
 ) -> dict[str, Tensor] | None:
     """Dense Cholesky factor of the Hessian approximation over every free scalar unknown (3 per free row).
 
@@ -283,13 +297,11 @@ def _full_preconditioner(
     the inner problem's Hessian close to the identity; and ``Hq``, the quadratic terms' exact dense Hessian
     ``(n, n)`` (the inner solve evaluates them with it: one matrix-vector product per evaluation).
     ``None`` if the matrix is not positive definite even with a diagonal shift (the caller falls back to
-    node blocks).
+    node blocks). ``Hq_dense``, when given (the same round's quadratic terms), is used instead of ``Hq``.
     """
-    E, L = Hq.shape[0], int(plan["L"])
-    dev, dt = Hq.device, Hq.dtype
-    if Hq.shape[-1] != 3 * L:
-        Hq = (Hq[:, :, None, :, None] * torch.eye(3, dtype=dt, device=dev)[None, None, :, None, :]).reshape(E, 3 * L, 3 * L)
-    Hq_dense = _dense(plan, Hq)
+    if Hq_dense is None:
+        Hq_dense = _dense_quadratic(plan, Hq)
+    dev, dt = Hq_dense.device, Hq_dense.dtype
     Hf = Hq_dense + _dense(plan, Hv) if Hv is not None else Hq_dense.clone()
     if gvol is not None:
         g = gvol.reshape(-1)[plan["ff"]]
@@ -539,14 +551,17 @@ def fit_surfaces(
     plan = _full_plan(ref, free, live) if use_full else None
     pre: dict[str, Tensor] = {}
 
-    def one_preconditioner(quads: list[ElementQuadratic], u: Tensor, node: bool = False) -> dict[str, Tensor]:
+    def one_preconditioner(quads: list[ElementQuadratic], u: Tensor, node: bool = False,
+                           Hq_dense: Tensor | None = None) -> dict[str, Tensor]:
         # The Hessian of s·tr(XᵀHX) is 2sH: coupled blocks (E, 3L, 3L) for the full factor, each
         # coordinate's mean block (E, L, L) for node blocks.
         if use_full and not node:
-            Hq = sum(2 * q.scale * (q.coupled_hessian() if any(p.coupled for p in quads) else q.H) for q in quads)
+            Hq = None
+            if Hq_dense is None:
+                Hq = sum(2 * q.scale * (q.coupled_hessian() if any(p.coupled for p in quads) else q.H) for q in quads)
             Hv = _volume_gauss_newton_full(ref, u, J0, gw, V0, opts.volume_local, live) if opts.volume_local else None
             gv = _global_volume_gradient(ref, u, gw, V0) * math.sqrt(2 * opts.volume_global) if opts.volume_global else None
-            full = _full_preconditioner(ref, plan, Hq, Hv, gv)
+            full = _full_preconditioner(ref, plan, Hq, Hv, gv, Hq_dense)
             if full is not None:
                 return full
             log.warning("full preconditioner not positive definite: using node blocks")
@@ -560,14 +575,19 @@ def fit_surfaces(
             H = Hfull
         return _node_block_preconditioner(ref, free, H)
 
-    def set_preconditioner(data: ElementQuadratic, u: Tensor) -> None:
+    def set_preconditioner(data: ElementQuadratic, u: Tensor, cache: dict[int, Tensor]) -> None:
+        """Preconditioners of every subject at ``u``; ``cache`` keeps each subject's dense quadratic Hessian
+        for the rest of the round (it depends on the round's projections only)."""
         quads = []
         for b in range(B):
             qb = [ElementQuadratic(data.H[b], data.b[b], data.c[b], dofs=live), smooth]
             if attach is not None:
                 qb.append(ElementQuadratic(attach.H[b], attach.b[b], attach.c[b], dofs=live))
             quads.append(qb)
-        parts = [one_preconditioner(quads[b], u[b]) for b in range(B)]
+        parts = [one_preconditioner(quads[b], u[b], Hq_dense=cache.get(b)) for b in range(B)]
+        for b, p_ in enumerate(parts):
+            if "Hq" in p_:
+                cache[b] = p_["Hq"]
         if any("U" in p_ for p_ in parts) and not all("U" in p_ for p_ in parts):
             # a subject fell back to node blocks: node blocks for all (one kind per batched solve)
             parts = [p_ if "S" in p_ else one_preconditioner(quads[b], u[b], node=True) for b, p_ in enumerate(parts)]
@@ -650,10 +670,11 @@ def fit_surfaces(
         quad = data + smooth_u + attach if attach is not None else data + smooth_u
         # One subject: evaluate without the batch dimension (the unbatched kernels are ~20 % faster).
         quad1 = ElementQuadratic(quad.H[0], quad.b[0], quad.c[0], dofs=live) if B == 1 else quad
+        round_cache: dict[int, Tensor] = {}
 
         def inner(base: Tensor, act: Tensor, max_iter: int) -> tuple[Tensor, object]:
             """L-BFGS from ``base`` on variables preconditioned at ``base``; returns the parameters and info."""
-            set_preconditioner(data, base)
+            set_preconditioner(data, base, round_cache)
             dense = None
             if "Hq" in pre:
                 # With the dense factor the quadratic terms are exactly f₀ + g₀ᵀδ + ½ δᵀ H δ in the step δ of
@@ -689,9 +710,9 @@ def fit_surfaces(
         # The round's first iteration is the Gauss–Newton step of its model, preconditioned at the round's
         # start. Where that does not already meet the tolerance, the preconditioner is rebuilt where the step
         # ended (the volume term's Hessian moves with a large step) and L-BFGS goes on from there: the
-        # remaining steps are then nearly Newton steps (on the peer problem ~50 evaluations became ~7).
+        # remaining steps are then nearly Newton steps (on the peer problem ~50 evaluations became ~5).
         # Both depend only on the round's start and projections, so a run continued from a checkpoint
-        # (initial=) takes exactly the steps an uninterrupted one does.
+        # (initial=) takes exactly the steps an uninterrupted one does (to the projections' rounding).
         u_first, info = inner(u_round, active, 1)
         evaluations = info.evaluations
         more = active & ~info.converged & (info.iterations > 0)
