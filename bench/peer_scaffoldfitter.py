@@ -351,8 +351,12 @@ def _best(runs: list[dict]) -> dict:
 
 
 def compare(prob: Problem, repeat: int = 2, sf_settings: dict | None = None, fm_options: dict | None = None,
-            one_iteration: bool = True) -> dict:
-    """Run both peers on ``prob``; returns the result dictionary (without machine information)."""
+            one_iteration: bool = True, fm_repeat: int = 3) -> dict:
+    """Run both peers on ``prob``; returns the result dictionary (without machine information).
+
+    The timed runs are interleaved, ``fm_repeat`` facemorph fits before each of the ``repeat`` scaffoldfitter
+    fits, so that both peers' best times come from the same stretch of a shared machine's load.
+    """
     from facemorph.io.exformat import read_ex
 
     sf_settings = dict(SF_SETTINGS if sf_settings is None else sf_settings)
@@ -361,22 +365,26 @@ def compare(prob: Problem, repeat: int = 2, sf_settings: dict | None = None, fm_
 
     # warm-up: torch's lazy imports (torch._dynamo on the first L-BFGS step, scipy's KD-tree) are not timed
     run_facemorph(prob.model_path, prob.points[:200], dict(fm_options, max_outer=1, max_inner=2))
-    runs = []
-    for _ in range(max(1, repeat)):
-        info, mesh = run_facemorph(prob.model_path, prob.points, fm_options)
-        runs.append(info)
-    fm = _best(runs)
-    fm["options"] = fm_options
-    fm.update(prob.measure(mesh))
-    out = {"facemorph": fm}
-
     variants = [("scaffoldfitter", sf_settings)]
     if one_iteration and sf_settings["iterations"] != 1:
         variants.append(("scaffoldfitter_1iteration", dict(sf_settings, iterations=1)))
+    fm_runs: list[dict] = []
+    sf_runs: dict[str, list[dict]] = {name: [] for name, _ in variants}
+    mesh = None
+    for _ in range(max(1, repeat)):
+        for name, s in variants:
+            for _ in range(max(1, fm_repeat)):
+                info, mesh = run_facemorph(prob.model_path, prob.points, fm_options)
+                fm_runs.append(info)
+            path = os.path.join(prob.tmp, f"{name}_fitted.exf")
+            sf_runs[name].append(run_scaffoldfitter(prob.model_path, prob.data_path, path, s))
+    fm = _best(fm_runs)
+    fm["options"] = fm_options
+    fm.update(prob.measure(mesh))
+    out = {"facemorph": fm}
     for name, s in variants:
         path = os.path.join(prob.tmp, f"{name}_fitted.exf")
-        runs = [run_scaffoldfitter(prob.model_path, prob.data_path, path, s) for _ in range(max(1, repeat))]
-        sf = _best(runs)
+        sf = _best(sf_runs[name])
         sf["settings"] = s
         fitted = read_ex(path)
         prob.ensure_group(fitted, notes)
@@ -423,7 +431,9 @@ def main() -> None:
     ap.add_argument("--amplitude", type=float, default=5.0, help="mm")
     ap.add_argument("--noise", type=float, default=0.2, help="mm")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--repeat", type=int, default=2, help="timed runs of each peer (best is reported)")
+    ap.add_argument("--repeat", type=int, default=2, help="timed runs of each scaffoldfitter variant (best is reported)")
+    ap.add_argument("--fm-repeat", type=int, default=3,
+                    help="facemorph runs before each scaffoldfitter run (best of all is reported)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads for facemorph")
     ap.add_argument("--sweep", action="store_true", help="sweep scaffoldfitter penalties instead (slow)")
     ap.add_argument("--keep", default=None, help="directory for the EX files (default: a temporary one)")
@@ -437,7 +447,7 @@ def main() -> None:
         if args.sweep:
             sweep(prob)
             return
-        res = compare(prob, repeat=args.repeat)
+        res = compare(prob, repeat=args.repeat, fm_repeat=args.fm_repeat)
     import cmlibs.zinc.context
     import scaffoldfitter
 

@@ -43,7 +43,7 @@ def test_peers_smoke(bench, tmp_path):
         prob = bench.Problem(str(tmp_path), elements=(3, 2, 1), n_points=1000, seed=1, n_material=(200, 100))
         assert abs(prob.V0 - 120 * 80 * 15) < 1e-6 * prob.V0
         sf = dict(bench.SF_SETTINGS, iterations=1)
-        res = bench.compare(prob, repeat=1, sf_settings=sf, one_iteration=False)
+        res = bench.compare(prob, repeat=1, sf_settings=sf, one_iteration=False, fm_repeat=1)
     finally:
         torch.set_num_threads(threads)
     fm, sfr = res["facemorph"], res["scaffoldfitter"]
