@@ -449,6 +449,7 @@ def fit_surfaces(
     initial: Sequence[Tensor | None] | None = None,
     device=None,
     dtype: torch.dtype = torch.float64,
+    measure_reference: bool = True,
 ) -> list[FitResult | FitError]:
     """Fit one template to B subjects' points as one batched problem (the leading batch dimension of the
     parameters): one projection, one objective evaluation and one inner solver call serve all subjects.
@@ -459,7 +460,9 @@ def fit_surfaces(
     elements) is returned in its place as a :class:`FitError` and does not stop the others.
 
     Args are as for :func:`fit_surface`, each one a sequence with one entry per subject (``None`` entries
-    allowed); ``callback(b, record)`` is called after each subject's round.
+    allowed); ``callback(b, record)`` is called after each subject's round. With ``measure_reference``
+    False and starts given (a caller that fits round by round and keeps the reference's metrics), the data
+    are not projected onto the reference: ``rms_initial`` / ``max_initial`` are then the start's.
 
     Returns:
         one :class:`FitResult` or :class:`FitError` per subject, in order.
@@ -645,11 +648,16 @@ def fit_surfaces(
     def who(b: int) -> str:
         return f"subject {b}: " if B > 1 else ""
 
-    started = any(i is not None for i in initial)
-    proj, w, m0 = measure(u0.expand(B, *u0.shape))  # rms_initial is always the reference's
-    mcur = m0
-    if started:
-        proj, w, mcur = measure(u_start)
+    # A start equal to the reference (a run's first round) needs no second projection.
+    started = any(i is not None for i in initial) and not bool((u_start == u0).all())
+    if started and not measure_reference:
+        proj, w, m0 = measure(u_start)
+        mcur = m0
+    else:
+        proj, w, m0 = measure(u0.expand(B, *u0.shape))  # rms_initial is the reference's
+        mcur = m0
+        if started:
+            proj, w, mcur = measure(u_start)
     for b in range(B):
         if mcur[b]["points_used"] == 0:
             raise MeshError(f"{who(b)}no data point is usable (all beyond the group's boundary, the cut-off or the "

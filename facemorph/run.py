@@ -684,6 +684,7 @@ def _rounds(runs: Sequence[_Run], callback: Callable[[int, dict], None] | None) 
             normals=[runs[i].inp.normals for i in act], attachments=[runs[i].inp.attachments for i in act],
             truth=[truths[i] for i in act], callback=lambda b, rec: recs[b].append(rec),
             initial=[runs[i].params for i in act], device=runs[act[0]].inp.device, dtype=runs[act[0]].inp.dtype,
+            measure_reference=False,  # each round reports its start (rms_start); the reference's is not needed
         )
         for b, (i, res) in enumerate(zip(act, out)):
             r = runs[i]

@@ -224,6 +224,23 @@ def test_batched_lbfgs_line_searches_are_per_subject():
         assert torch.allclose(x[k], torch.linalg.solve(A[k], bvec[k]), atol=1e-8, rtol=1e-8)
 
 
+def test_lbfgs_first_step_one_is_the_newton_step_of_a_preconditioned_quadratic():
+    """With an identity Hessian (what the fit's preconditioning aims at) ``first_step=1`` lands on the
+    minimum with one evaluation after the start; torch's rule min(1, 1/‖g‖₁) starts far shorter."""
+    from facemorph.lbfgs import lbfgs
+
+    b = torch.linspace(-3, 5, 40, dtype=torch.float64)[None]
+
+    def fun(x):
+        return 0.5 * (x * x).sum(-1) - (b * x).sum(-1), x - b
+
+    x, info = lbfgs(fun, torch.zeros_like(b), max_iter=50, tol=1e-14, first_step=1.0)
+    assert info.evaluations == 2 and bool(info.converged[0])
+    torch.testing.assert_close(x, b)
+    _, slow = lbfgs(fun, torch.zeros_like(b), max_iter=50, tol=1e-14)
+    assert slow.evaluations > info.evaluations
+
+
 def test_lbfgs_refuses_a_jump_into_a_fold_but_not_a_crossing_at_its_edge():
     """A trial beyond the feasibility boundary (m ≤ 0) is refused from a sound point (m > 0.05) and allowed
     from near the boundary, so the search neither jumps into a fold nor stalls in front of one."""
