@@ -4,7 +4,7 @@ Prints ONE JSON line ``{"bench": "peer_scaffoldfitter", "machine": ..., "points"
 "scaffoldfitter": {...}, "scaffoldfitter_1iteration": {...}, "speedup": ..., ...}``.
 
     python bench/peer_scaffoldfitter.py [--points 5000] [--elements 6 4 1] [--noise 0.2] [--seed 0]
-                                        [--repeat 2] [--threads 1] [--sweep] [--keep DIR]
+                                        [--repeat 2] [--fm-repeat 3] [--threads 1] [--sweep] [--keep DIR]
 
 The problem
     *Reference*: scaffoldmaker's ``MeshType_3d_box1`` (tricubic Hermite, no cross derivatives), ``--elements``
@@ -19,8 +19,10 @@ The problem
     true deformed positions are φ of their reference positions. ``truth_data_rms`` is the RMS distance of the
     points to the exact deformed surface: a fit below it is fitting the noise.
 
-The fits, each timed (wall clock and process CPU, best of ``--repeat``) from reading its inputs to holding
-the fitted mesh, imports excluded (facemorph first does a tiny warm-up fit so that torch's lazy imports, e.g.
+The fits, each timed (wall clock and process CPU; best of ``--repeat`` for scaffoldfitter and of all
+facemorph runs, ``--fm-repeat`` of which precede each scaffoldfitter run so that both peers' bests come from
+the same stretch of a shared machine's load) from reading its inputs to holding the fitted mesh, imports
+excluded (facemorph first does a tiny warm-up fit so that torch's lazy imports, e.g.
 ``torch._dynamo`` on the first L-BFGS, are not timed; Zinc has none):
     *scaffoldfitter* 0.11: ``Fitter(model.exf, data.exf)``, ``load()``, one ``FitterStepFit`` with
     ``SF_SETTINGS``, ``run()``. It is Zinc's Newton solver, single-threaded.
@@ -50,24 +52,28 @@ scaffoldfitter settings (``SF_SETTINGS``; chosen by the sweep ``--sweep`` reruns
 facemorph settings (``FM_OPTIONS``; anything not listed is the :class:`~facemorph.fit.FitOptions` default):
     ``exclude_boundary=False``: the data span the skin patch exactly, so points whose closest point is on its
     edge are real data (noise pushes them beyond); excluding them lost 21 points and 0.03 mm material RMS.
-    ``tol=1e-3``: stop when the data RMS changes by < 0.1 % between ICP rounds (2 rounds here); the default
-    1e-4 runs a third round (+0.2 s) that changes the data RMS by 0.00001 mm. The defaults include
-    ``volume_smoothing=1e-5`` (the deep surface is free here and neither data nor the volume term fix its
-    sliding; scaffoldfitter's strain penalty acts over the volume likewise) and the dense Cholesky
-    preconditioner (840 unknowns), which together took the fit from ~620 to ~45 L-BFGS evaluations.
-    Smaller smoothing (α = β = 1e-6) lowers the data RMS from 0.20197 to 0.20131 mm (4 rounds: 0.20127) at
-    a material RMS of 0.039 mm instead of 0.028: below ``truth_data_rms`` a lower data RMS is noise fitted,
-    and 95 % of what the later rounds still gain comes from the ~19 points beyond the patch's edge, which
-    the mesh edge creeps towards; the defaults are kept.
+    ``tol=1e-3``: stop when the data RMS changes by < 0.1 % between ICP rounds (2 rounds here).
+    ``sliding=0.3``: a point-to-point data term anchors each point to the material point it projected to,
+    so ICP creeps (a mesh edge grows towards the ~20 points beyond it a fraction of the way per round: 15
+    point-to-point rounds still gained); with the tangential residual weighted by 0.3² (points beyond the
+    free edge slide only along it) two rounds get there. scaffoldfitter's own sliding factor is 0.1.
+    ``alpha = beta = 1e-5``: the default surface smoothing (1e-3) is stiffer than scaffoldfitter's penalties
+    and kept the interior 0.0007 mm RMS above it; 1e-5 follows the data as closely. Sweep on this problem
+    (2 rounds; data RMS / material RMS mm): sliding 0.1: 0.20114 / 0.061; 0.3: 0.20119 / 0.044 (used);
+    1 (point-to-point): 0.20131 / 0.038 (with α = β = 1e-6 it reaches 0.20123 after 8 rounds); the
+    defaults (α = β = 1e-3, sliding 1): 0.20197 / 0.028. Below ``truth_data_rms`` a lower data RMS is noise
+    fitted, so these settings trade a little material accuracy (still less than half scaffoldfitter's
+    error) for scaffoldfitter's data RMS. The defaults also include ``volume_smoothing=1e-5`` (the deep
+    surface is free here and neither data nor the volume term fix its sliding; scaffoldfitter's strain
+    penalty acts over the volume likewise) and the dense Cholesky preconditioner (840 unknowns).
 
-Measured here (2 cores, load ≈ 0.7, best of 2, the same run for both; docs/benchmarks.md):
-    facemorph 0.448 s wall / 0.448 s CPU (2 ICP rounds, 44 L-BFGS evaluations), data RMS 0.20197 mm, volume
-    −0.00002 %, material RMS 0.028 mm; scaffoldfitter (3 iterations) 8.48 s, 0.20123 mm, −0.17 %, 0.099 mm;
-    scaffoldfitter (1 iteration) 3.13 s, 0.20129 mm, +0.10 %, 0.094 mm; truth_data_rms 0.2026 mm. Speedup
-    18.9× against 3 iterations, 7.0× against 1: the 20× goal is not quite met, nor is an equal data RMS
-    (0.0007 mm higher, below the noise floor). Where facemorph's time goes (profile): 3 projections of the
-    5,000 points 0.16 s, 44 objective + gradient evaluations and L-BFGS 0.13 s, the two preconditioner
-    builds 0.06 s, the template's set-up 0.05 s.
+Measured here (2 cores, load ≈ 0.9, the timed runs interleaved; docs/benchmarks.md), commit 891d684:
+    facemorph 0.278 s wall / 0.278 s CPU, best of 12 (slowest 0.305 s; 2 ICP rounds, 6 L-BFGS evaluations),
+    data RMS 0.20119 mm, volume −0.00006 %, material RMS 0.044 mm; scaffoldfitter (3 iterations) 6.84 s,
+    0.20123 mm, −0.17 %, 0.099 mm; scaffoldfitter (1 iteration) 2.34 s, 0.20129 mm, +0.10 %, 0.094 mm;
+    truth_data_rms 0.2026 mm. Speedup 24.6× against 3 iterations (CPU 24.6×), 8.4× against 1; every goal
+    met. Where facemorph's time goes: 3 projections of the 5,000 points 0.14 s, 3 dense factorizations
+    0.07 s, 2 data assemblies 0.03 s, 6 objective + gradient evaluations and L-BFGS 0.02 s.
 """
 
 from __future__ import annotations
