@@ -216,10 +216,10 @@ def quadratic_from_points(
         block (c, d) is Σ_rows g_cd Bwᵀ B, computed for the 6 pairs c ≤ d (g is symmetric)."""
         if g is None:
             return Bw.transpose(-1, -2) @ B
-        g6 = g[..., _PAIR_C, _PAIR_D]  # (..., R, 6)
+        g6 = g[..., _PAIR_C.to(g.device), _PAIR_D.to(g.device)]  # (..., R, 6)
         A = (Bw[..., :, None] * g6[..., None, :]).flatten(-2)  # (..., R, L·6): [l, pair]
         Hr = (A.transpose(-1, -2) @ B).reshape(*A.shape[:-2], L, 6, L)  # [l, pair, m]
-        Hr = Hr[..., _PAIR_OF.reshape(-1), :].reshape(*A.shape[:-2], L, 3, 3, L)  # [l, c, d, m]
+        Hr = Hr[..., _PAIR_OF.reshape(-1).to(g.device), :].reshape(*A.shape[:-2], L, 3, 3, L)  # [l, c, d, m]
         return Hr.transpose(-1, -2).reshape(*A.shape[:-2], 3 * L, 3 * L)  # [l, c, m, d]
 
     if N and nb * E * n_max * M <= 4 * nb * N * M + (1 << 16):
