@@ -57,3 +57,24 @@ def test_peers_smoke(bench, tmp_path):
     assert abs(fm["volume_change_percent"]) < 0.01
     assert abs(fm["volume_change_percent"]) < abs(sfr["volume_change_percent"])
     assert res["speedup"] > 0
+
+
+def test_sliding_reaches_the_edge_points_in_fewer_rounds(bench, tmp_path):
+    """On the peer problem the data extend to the patch's free edge (noise puts some beyond it). With a
+    point-to-point term ICP creeps towards those points a round at a time; the sliding term (points beyond
+    the edge slide only along it) gets closer in the same two rounds, and still keeps the volume."""
+    import torch
+
+    prob = bench.Problem(str(tmp_path), elements=(3, 2, 1), n_points=1500, seed=2, n_material=(100, 50))
+    base = dict(exclude_boundary=False, tol=0.0, max_outer=2, alpha=(1e-5, 1e-5), beta=(1e-5, 1e-5, 1e-5))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        out = {}
+        for s in (1.0, 0.3):
+            info, mesh = bench.run_facemorph(prob.model_path, prob.points, dict(base, sliding=s))
+            out[s] = prob.measure(mesh)
+    finally:
+        torch.set_num_threads(threads)
+    assert out[0.3]["data_rms"] < out[1.0]["data_rms"], out
+    assert abs(out[0.3]["volume_change_percent"]) < 0.01
