@@ -101,7 +101,7 @@ import yaml
 from .config import ConfigError, apply_overrides, parse_overrides
 from .errors import FileFormatError, MissingDependencyError
 from .io.atomic import atomic_write_text, json_safe
-from .runconfig import _expand, _expand_value
+from .runconfig import expand_path, expand_path_value
 
 __all__ = [
     "BatchConfig",
@@ -270,16 +270,16 @@ def load_batch_config(path: str | os.PathLike, overrides: Sequence[str] | Mappin
             raise ConfigError(f"{at}: {key} must be a path, got {value!r}")
         if key == "run":
             if isinstance(value, str):
-                value = _expand(value, base)
+                value = expand_path(value, base)
             elif isinstance(value, Mapping):
                 value = _Lined(value) if not isinstance(value, _Lined) else value
             else:
                 raise ConfigError(f"{at}: run must be a run-config file or a mapping of run-config sections, got "
                                   f"{value!r}")
         elif key == "subjects" and value is not None:
-            value = _expand(value, base)
+            value = expand_path(value, base)
         elif key == "output" and value is not None:
-            value = _expand(value, None)
+            value = expand_path(value, None)
         elif key == "population" and not isinstance(value, (bool, Mapping)):
             raise ConfigError(f"{at}: population must be true, false or a mapping of facemorph.population.summarize "
                               f"options (modes, figure, ...), got {value!r}")
@@ -310,7 +310,7 @@ def load_batch_config(path: str | os.PathLike, overrides: Sequence[str] | Mappin
     if cfg.scheduler is not None and cfg.executor != "dask":
         raise ConfigError(f"{where.get('scheduler')}: scheduler applies to executor: dask (executor is "
                           f"{cfg.executor!r}, from {where.get('executor', 'the default')}); set executor=dask")
-    output = cfg.output or _expand(str(Path("runs") / p.stem), None)
+    output = cfg.output or expand_path(str(Path("runs") / p.stem), None)
     return dataclasses.replace(cfg, output=output, run_overrides=run_ov, where=where)
 
 
@@ -347,7 +347,7 @@ def load_run_config(bc: BatchConfig):
         sources: dict[str, str] = {}
         merged: dict = {}
         for i in includes:
-            ipath = Path(_expand(i, base))
+            ipath = Path(expand_path(i, base))
             if not ipath.is_file():
                 raise ConfigError(f"{at}: run.include: no such file {ipath}")
             merged = rc._merge(merged, rc._load_layers(ipath, (), sources))
@@ -423,7 +423,7 @@ def _resolve_override_paths(ov: Mapping[str, Any], base: Path) -> dict[str, Any]
             continue
         if key == "registration.model_landmarks" and v in _LANDMARK_WORDS:
             continue
-        out[key] = _expand_value(v, base)
+        out[key] = expand_path_value(v, base)
     return out
 
 
@@ -538,8 +538,8 @@ def _read_csv_manifest(p: Path, keys: _RunKeys | None, errors: list[str]) -> lis
                     meta[h[5:]] = v
                 else:
                     ov[h] = v
-            subjects.append(Subject(rec["id"], _expand(rec["scan"], base),
-                                    _expand(rec["landmarks"], base) if rec.get("landmarks") else None,
+            subjects.append(Subject(rec["id"], expand_path(rec["scan"], base),
+                                    expand_path(rec["landmarks"], base) if rec.get("landmarks") else None,
                                     _resolve_override_paths(ov, base), meta, where))
     except csv.Error as exc:
         errors.append(f"{p}:{reader.line_num}: malformed CSV: {exc}")
@@ -602,7 +602,7 @@ def _read_yaml_manifest(p: Path, keys: _RunKeys | None, errors: list[str]) -> li
                     bad = True
         if bad:
             continue
-        subjects.append(Subject(item["id"], _expand(scan, base), _expand(lm, base) if lm else None,
+        subjects.append(Subject(item["id"], expand_path(scan, base), expand_path(lm, base) if lm else None,
                                 _resolve_override_paths(flat_ov, base), dict(meta), where))
     return subjects
 

@@ -97,6 +97,8 @@ __all__ = [
     "with_overrides",
     "check_inputs",
     "input_paths",
+    "expand_path",
+    "expand_path_value",
     "RESUMABLE_KEYS",
 ]
 
@@ -474,22 +476,24 @@ def _merge(base: dict, top: Mapping) -> dict:
     return out
 
 
-def _expand(p: str, base: Path | None) -> str:
+def expand_path(p: str, base: Path | None) -> str:
+    """``p`` with ``~`` and environment variables expanded, made absolute against ``base`` (default: the
+    working directory) and normalised: how every input path of a config file is read."""
     q = Path(os.path.expandvars(os.path.expanduser(p)))
     if not q.is_absolute():
         q = (base or Path.cwd()) / q
     return str(Path(os.path.normpath(q)))
 
 
-def _expand_value(v: Any, base: Path | None) -> Any:
+def expand_path_value(v: Any, base: Path | None) -> Any:
     """A path value resolved against ``base``: a string, each string of a list, or each string value of a
     mapping; anything else unchanged (left for the type check)."""
     if isinstance(v, str):
-        return _expand(v, base)
+        return expand_path(v, base)
     if isinstance(v, list):
-        return [_expand(x, base) if isinstance(x, str) else x for x in v]
+        return [expand_path(x, base) if isinstance(x, str) else x for x in v]
     if isinstance(v, Mapping):
-        return {k: _expand(x, base) if isinstance(x, str) else x for k, x in v.items()}
+        return {k: expand_path(x, base) if isinstance(x, str) else x for k, x in v.items()}
     return v
 
 
@@ -505,16 +509,16 @@ def _resolve_paths(d: dict, base: Path | None) -> dict:
         if leaf.endswith(".*"):
             inner = node.get(leaf[:-2])
             if isinstance(inner, dict):
-                node[leaf[:-2]] = _expand_value(inner, base)
+                node[leaf[:-2]] = expand_path_value(inner, base)
             continue
         v = node.get(leaf)
         if key == "registration.model_landmarks" and v in _LANDMARK_WORDS:
             continue
         if isinstance(v, (str, list)):
-            node[leaf] = _expand_value(v, base)
+            node[leaf] = expand_path_value(v, base)
     output = out.get("output")
     if isinstance(output, dict) and isinstance(output.get("dir"), str):
-        output["dir"] = _expand(output["dir"], None)
+        output["dir"] = expand_path(output["dir"], None)
     return out
 
 
@@ -550,7 +554,7 @@ def _load_layers(path: Path, stack: tuple[Path, ...], sources: dict[str, str]) -
         raise ConfigError(f"{path}: include must be a file name or a list of file names, got {inc!r}")
     merged: dict = {}
     for i in includes:
-        ipath = Path(_expand(i, path.parent))
+        ipath = Path(expand_path(i, path.parent))
         if not ipath.exists():
             raise ConfigError(f"{path}: include: no such file {ipath}")
         merged = _merge(merged, _load_layers(ipath, stack + (path,), sources))
