@@ -165,12 +165,14 @@ def small_subjects():
     return mesh, cases
 
 
-def test_batched_fit_equals_one_fit_per_subject(small_subjects):
-    """Subjects of different sizes fitted as one batched problem get each subject's own fit."""
+@pytest.mark.parametrize("sliding", [1.0, 0.3])
+def test_batched_fit_equals_one_fit_per_subject(small_subjects, sliding):
+    """Subjects of different sizes fitted as one batched problem get each subject's own fit (with the
+    point-to-point and the sliding data term)."""
     from facemorph.fit import fit_surfaces
 
     mesh, cases = small_subjects
-    opts = FitOptions(max_outer=3, max_inner=40)
+    opts = FitOptions(max_outer=3, max_inner=40, sliding=sliding)
     batched = fit_surfaces(mesh, [c.points for c in cases], opts, attachments=[c.attachments for c in cases],
                            truth=[_material_rms(c) for c in cases])
     for c, rb in zip(cases, batched):
