@@ -186,9 +186,7 @@ def _metric(proj, sliding: float) -> Tensor:
 def _volume_jacobian_rows(ref: HermiteMesh, u: Tensor, dofs: Tensor | None = None) -> Tensor:
     """∂J/∂X_e ``(E, G, 3, L)`` at the 5-point Gauss points: ∂J/∂X[l, c] = Σ_i cof(∂x/∂ξ)[c, i] ∂B_l/∂ξ_i
     (over the local DOFs ``dofs``, default all)."""
-    dB, _ = ref._gauss_first(5)  # (G, 3, L)
-    if dofs is not None:
-        dB = dB.index_select(-1, dofs)
+    dB, _ = ref._gauss_first(5, dofs)  # (G, 3, L)
     Jm = gauss_dx_dxi(dB, ref.element_dofs(u, dofs))  # (E, G, 3, 3)
     cof = torch.linalg.det(Jm)[..., None, None] * torch.linalg.inv(Jm).transpose(-1, -2)
     return cof @ dB  # (E, G, 3, L): [c, l]
@@ -235,9 +233,7 @@ def _full_plan(ref: HermiteMesh, free: Tensor, dofs: Tensor | None = None) -> di
     in the dense matrix over the free rows: fixed by the mesh, built once per fit. A pair's 3 × 3 coordinate
     block then goes to rows ``3·r + c`` (``r`` the free row's position, ``c`` the coordinate: row-major like
     ``u[free]``)."""
-    idx, coef = ref.dof_index, ref.dof_coef
-    if dofs is not None:
-        idx, coef = idx.index_select(1, dofs), coef.index_select(1, dofs)
+    idx, coef = ref.dof_map(dofs)
     E, L, J = idx.shape
     dev = ref.device
     nf = len(free)
@@ -261,8 +257,7 @@ def _full_plan(ref: HermiteMesh, free: Tensor, dofs: Tensor | None = None) -> di
     c, d = torch.arange(3, device=dev).repeat_interleave(3), torch.arange(3, device=dev).repeat(3)
     rows = (e * L + lm // L)[:, None] * 3 + c
     gather = (rows * (3 * L) + (lm % L)[:, None] * 3 + d).reshape(-1)
-    return {"gather": gather, "dst": torch.cat(dst), "coef": torch.cat(val), "nf": torch.tensor(nf), "ff": ff,
-            "L": torch.tensor(L)}
+    return {"gather": gather, "dst": torch.cat(dst), "coef": torch.cat(val), "nf": torch.tensor(nf), "ff": ff}
 
 
 def _dense(plan: dict[str, Tensor], blk: Tensor) -> Tensor:
@@ -275,23 +270,14 @@ def _dense(plan: dict[str, Tensor], blk: Tensor) -> Tensor:
     return D.reshape(nf, nf, 3, 3).permute(0, 2, 1, 3).reshape(3 * nf, 3 * nf)
 
 
-def _dense_quadratic(plan: dict[str, Tensor], Hq: Tensor) -> Tensor:
-    """The dense Hessian of the quadratic terms from their blocks ``(E, L, L)`` (separable) or coupled."""
-    E, L = Hq.shape[0], int(plan["L"])
-    if Hq.shape[-1] != 3 * L:
-        eye = torch.eye(3, dtype=Hq.dtype, device=Hq.device)
-        Hq = (Hq[:, :, None, :, None] * eye[None, None, :, None, :]).reshape(E, 3 * L, 3 * L)
-    return _dense(plan, Hq)
-
-
 def _full_preconditioner(
-    ref: HermiteMesh, plan: dict[str, Tensor], Hq: Tensor | None, Hv: Tensor | None, gvol: Tensor | None,
+    plan: dict[str, Tensor], Hq: Tensor | None, Hv: Tensor | None, gvol: Tensor | None,
     Hq_dense: Tensor | None = None,
 ) -> dict[str, Tensor] | None:
     """Dense Cholesky factor of the Hessian approximation over every free scalar unknown (3 per free row).
 
-    ``Hq`` ``(E, L, L)`` are the quadratic terms' Hessian blocks (the same for each coordinate; or coupled
-    blocks ``(E, L·3, L·3)``, rows ``(l, c)``), ``Hv`` ``(E, L·3, L·3)`` the volume term's Gauss–Newton
+    ``Hq`` ``(E, L·3, L·3)`` are the quadratic terms' coupled Hessian blocks (rows ``(l, c)``; a separable
+    form's are ``H ⊗ I₃``: :meth:`ElementQuadratic.coupled_hessian`), ``Hv`` the volume term's Gauss–Newton
     blocks, ``gvol`` ``(P, 3)`` the scaled global volume gradient (a rank-one term); ``plan`` from
     :func:`_full_plan`. Returns ``U = Lᵀ`` (upper) with ``L Lᵀ = H``: the change of variables y = U Δu makes
     the inner problem's Hessian close to the identity; and ``Hq``, the quadratic terms' exact dense Hessian
@@ -300,7 +286,7 @@ def _full_preconditioner(
     node blocks). ``Hq_dense``, when given (the same round's quadratic terms), is used instead of ``Hq``.
     """
     if Hq_dense is None:
-        Hq_dense = _dense_quadratic(plan, Hq)
+        Hq_dense = _dense(plan, Hq)
     dev, dt = Hq_dense.device, Hq_dense.dtype
     Hf = Hq_dense + _dense(plan, Hv) if Hv is not None else Hq_dense.clone()
     if gvol is not None:
@@ -559,12 +545,10 @@ def fit_surfaces(
         # The Hessian of s·tr(XᵀHX) is 2sH: coupled blocks (E, 3L, 3L) for the full factor, each
         # coordinate's mean block (E, L, L) for node blocks.
         if use_full and not node:
-            Hq = None
-            if Hq_dense is None:
-                Hq = sum(2 * q.scale * (q.coupled_hessian() if any(p.coupled for p in quads) else q.H) for q in quads)
+            Hq = None if Hq_dense is not None else sum(2 * q.scale * q.coupled_hessian() for q in quads)
             Hv = _volume_gauss_newton_full(ref, u, J0, gw, V0, opts.volume_local, live) if opts.volume_local else None
             gv = _global_volume_gradient(ref, u, gw, V0) * math.sqrt(2 * opts.volume_global) if opts.volume_global else None
-            full = _full_preconditioner(ref, plan, Hq, Hv, gv, Hq_dense)
+            full = _full_preconditioner(plan, Hq, Hv, gv, Hq_dense)
             if full is not None:
                 return full
             log.warning("full preconditioner not positive definite: using node blocks")

@@ -302,14 +302,18 @@ class HermiteMesh:
         """Element-local DOFs ``(..., E, L, 3)`` from the DOF map; with ``dofs`` only those local DOFs
         ``(..., E, len(dofs), 3)`` (e.g. :meth:`live_dofs`)."""
         u = self.params if params is None else params
-        idx, coef = self.dof_index, self.dof_coef
-        if dofs is not None:
-            idx, coef = idx.index_select(1, dofs), coef.index_select(1, dofs)
+        idx, coef = self.dof_map(dofs)
         # index_select (backward: index_add) is much faster than advanced indexing under autograd.
         g = u.index_select(-2, idx.reshape(-1)).reshape(*u.shape[:-2], *idx.shape, 3)
         if idx.shape[-1] == 1:
             return g[..., 0, :] * coef
         return (g * coef[..., None]).sum(-2)
+
+    def dof_map(self, dofs: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``dof_index``, ``dof_coef`` ``(E, L, J)``, or their rows for the local DOFs ``dofs``."""
+        if dofs is None:
+            return self.dof_index, self.dof_coef
+        return self.dof_index.index_select(1, dofs), self.dof_coef.index_select(1, dofs)
 
     def live_dofs(self) -> Tensor | None:
         """Indices of the local DOFs that some element maps to a parameter ``(L',)``, or ``None`` when all
@@ -467,8 +471,10 @@ class HermiteMesh:
         return torch.linalg.solve(dX.transpose(-1, -2), dx.transpose(-1, -2)).transpose(-1, -2)
 
     # ------------------------------------------------------------------ integrals
-    def _gauss_first(self, order: int) -> tuple[Tensor, Tensor]:
-        return _gauss_basis(self.basis, order, self.dtype, str(self.device))
+    def _gauss_first(self, order: int, dofs: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """First-derivative basis ``(G, d, L)`` (its ``dofs`` columns only, if given) and weights ``(G,)``."""
+        dB, w = _gauss_basis(self.basis, order, self.dtype, str(self.device))
+        return (dB if dofs is None else dB.index_select(-1, dofs)), w
 
     def element_volumes(self, order: int = 5, params: Tensor | None = None) -> Tensor:
         """∫ det(∂x/∂ξ) dξ per element ``(..., E)`` by a tensor Gauss rule (exact for tricubic at order 5).

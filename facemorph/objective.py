@@ -397,9 +397,7 @@ def volume_smoothing_term(
 
 
 def _gauss_jacobians(mesh: HermiteMesh, u: Tensor, order: int, dofs: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    dB, w = mesh._gauss_first(order)  # (G, 3, L), (G,)
-    if dofs is not None:
-        dB = dB.index_select(-1, dofs)
+    dB, w = mesh._gauss_first(order, dofs)  # (G, 3, L), (G,)
     return det3(gauss_dx_dxi(dB, mesh.element_dofs(u, dofs))), w  # (..., E, G)
 
 
