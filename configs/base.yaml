@@ -2,15 +2,18 @@
 # Paths in a config file resolve against that file; output.dir against the working directory.
 fit:
   group: skin              # the host's face group fitted to the scan
-  volume_local: 100.0      # k of the pointwise incompressibility term (the default; DESIGN.md §6)
+  # Weights are dimensionless (fit.smoothing_units: relative): measured against the data term through the
+  # model's length scale, so these serve any mesh size and unit (docs/design.md, "Scale-free weights").
+  volume_local: 0.5        # k of the pointwise incompressibility term (the default; docs/design.md)
   volume_global: 0.0
-  alpha: [0.001, 0.001]    # Sobolev smoothing of the displacement (paper eq. 2), mm²
-  beta: [0.001, 0.001, 0.001]
-  max_outer: 10            # ICP rounds (each one checkpointed; --resume with more continues a run)
-  max_inner: 100           # L-BFGS iterations per round
-  tol: 1.0e-4              # stop when the data RMS changes by less than this fraction
+  alpha: [0.01, 0.01]      # Sobolev smoothing of the displacement over the skin (paper eq. 2)
+  beta: [0.01, 0.01, 0.01]
+  max_outer: 10            # ICP rounds at most (each one checkpointed; --resume with more continues a run)
+  max_inner: 20            # L-BFGS iterations per round
+  tol: 5.0e-3              # stop when the data RMS changes by less than this fraction in a round
+  decrease_tol: 1.0e-5     # ... or when the predicted remaining decrease is below this fraction
   normal_angle: 60.0
-  exclude_boundary: true
+  exclude_boundary: auto   # keep points beyond the skin's edge within a few noise widths (docs/design.md)
 transfer:
   outside: error           # a muscle point outside the host is an error
   method: full             # all nodal derivatives (DESIGN.md §7)

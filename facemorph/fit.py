@@ -1,12 +1,24 @@
-"""Volume-preserving surface fitting: ICP outer loop × L-BFGS inner loop (the paper's §II.A).
+"""Volume-preserving surface fitting: ICP rounds × a preconditioned L-BFGS inner solve (the paper's §II.A).
 
-Each outer iteration projects the data onto the current fitting surface (fixed during the inner solve),
-re-weights them (boundary, cut-off, normals, robust loss), and assembles the data term's element blocks;
-the inner solve minimises data + smoothing + volume + attachment terms by L-BFGS through autograd, on
-preconditioned variables (:mod:`facemorph.lbfgs`: one history and line search per subject, so that
-:func:`fit_surfaces` can fit several subjects as one batched problem). Divergence (non-finite values, an
-objective that explodes) and inverted elements are detected and raised as :class:`FitError`, never
-returned as a result (in a batch, returned in the failing subject's place).
+The objective (``docs/design.md``) is F = F_D + F_S + F_V + F_A over the free nodal parameters:
+
+- **data** ``F_D``: by default the *point-to-surface* distance, the mean of ``w_d dist(x_d, S(u))²``: every
+  evaluation re-projects the points onto the current surface (warm-started, :func:`~facemorph.projection.reproject`)
+  and differentiates ``‖x(e_d, ξ_d; u) − x_d‖²`` at the closest points by autograd (at a closest point the
+  residual is normal to the surface, or to the free edge it lies beyond, so the gradient at fixed ξ is the
+  exact gradient: the envelope theorem). ``data="point"`` is the paper's point-to-point term with material
+  points fixed for a round (``sliding`` < 1 weighs their tangential part less);
+- smoothing ``F_S``, volume ``F_V``, a through-thickness prior and attachments ``F_A``: :mod:`facemorph.objective`,
+  with dimensionless weights (``smoothing_units="relative"``) scaled by the model's length scale.
+
+Each ICP round projects the data exactly (:func:`~facemorph.projection.project_to_faces`), decides the
+points' weights (boundary rule, cut-off, normals, robust loss), assembles the Gauss–Newton Hessian of the
+round (data through the normal projector, the quadratic terms exactly, the volume terms by Gauss–Newton)
+and factors it once (:mod:`facemorph.precondition`); L-BFGS (:mod:`facemorph.lbfgs`, one history and line
+search per subject) uses that factor as its initial inverse Hessian, so its first step is the Gauss–Newton
+step. A fit stops when the predicted remaining decrease, the relative change of the data RMS or the
+noise floor says so, and reports which (``metrics["stop_reason"]``). Divergence and inverted elements are
+:class:`FitError`, never a result.
 
 This module imports torch and numpy only.
 """
@@ -27,17 +39,32 @@ from .errors import FacemorphError, MeshError
 from .mesh import HermiteMesh, gauss_dx_dxi
 from .objective import (
     ElementQuadratic,
+    length_scale,
     quadratic_from_points,
     reference_jacobians,
     robust_weights,
     smoothing_term,
+    through_thickness_term,
     volume_smoothing_term,
     volume_terms,
 )
 
-__all__ = ["FitOptions", "FitResult", "FitError", "fit_surface", "fit_surfaces", "projection_metrics", "free_rows"]
+__all__ = ["FitOptions", "FitResult", "FitError", "fit_surface", "fit_surfaces", "projection_metrics", "free_rows",
+           "STOP_REASONS"]
 
 log = logging.getLogger(__name__)
+
+#: Gauss order of the volume terms' Gauss–Newton blocks: the objective's own 5-point rule (a 3-point rule
+#: misjudged the softest modes' curvature by 1.6×, and L-BFGS then crept).
+GN_ORDER = 5
+
+#: Why a fit stopped (``metrics["stop_reason"]``).
+STOP_REASONS = {
+    "decrease": "the predicted remaining decrease fell below decrease_tol",
+    "rms_change": "the data RMS changed by less than tol in a round",
+    "noise": "the data RMS reached the scan's noise level",
+    "max_outer": "max_outer rounds were run",
+}
 
 
 class FitError(FacemorphError, RuntimeError):
@@ -58,45 +85,77 @@ class FitError(FacemorphError, RuntimeError):
 
 @dataclass(frozen=True)
 class FitOptions:
-    """Settings of :func:`fit_surface`. Weights are in mm² (see :mod:`facemorph.objective`)."""
+    """Settings of :func:`fit_surface`.
+
+    Weights are dimensionless (``smoothing_units="relative"``, the default): every prior is measured against
+    the data term (mm²) through the model's length scale ℓ (:func:`facemorph.objective.length_scale`: the
+    tissue's mean thickness under the fitted faces), so one value serves any element size and unit. With
+    ``smoothing_units="xi"`` the smoothing weights are the paper's (mm² per unit ξ) and the volume weights
+    are in mm².
+    """
 
     group: str = "skin"
-    alpha: tuple[float, float] = (1e-3, 1e-3)  # first-order Sobolev weights (ξ₁, ξ₂ of the face)
-    beta: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)  # second-order weights (11, 12, 22)
-    volume_smoothing: float = 1e-5  # α = β of the Sobolev norm over the volume (mm²): fixes the motions that
-    # neither data nor volume constrain to first order (a free deep surface sliding), so the fit is well posed
-    volume_global: float = 0.0  # k of ((V − V₀)/V₀)²
-    volume_local: float = 100.0  # k of ∫(J/J₀ − 1)² dV₀ / V₀ (the default: pointwise incompressibility)
-    attachment_weight: float = 1.0
+    data: str = "surface"  # surface: point-to-surface, re-projected in the solve | point: fixed material points
+    alpha: tuple[float, float] = (1e-2, 1e-2)  # first-order Sobolev weights of the surface (ξ₁, ξ₂ of the face)
+    beta: tuple[float, float, float] = (1e-2, 1e-2, 1e-2)  # second-order weights (11, 12, 22)
+    volume_smoothing: float = 1e-4  # Sobolev norm of the displacement over the volume (α = β)
+    through_thickness: float = 0.0  # the displacement's gradient across the wall, over the volume
+    smoothing_units: str = "relative"  # relative (dimensionless, × ℓ²) | xi (the paper's: mm² per unit ξ)
+    volume_global: float = 0.0  # k of ((V − V₀)/V₀)² (× ℓ²)
+    volume_local: float = 0.5  # k of ∫(J/J₀ − 1)² dV₀ / V₀ (× ℓ²; the default: pointwise incompressibility)
+    attachment_weight: float = 1.0  # the attachments' share against the data (both are means)
     fixed: tuple[str, ...] = ()  # node groups whose parameters are held fixed
-    max_outer: int = 15
-    max_inner: int = 100  # L-BFGS iterations per ICP round
-    tol: float = 1e-4  # stop when the data RMS changes by less than this fraction between ICP rounds
-    inner_tol: float = 1e-7  # stop an inner solve when its predicted remaining decrease is below this × F
+    max_outer: int = 10  # ICP rounds at most
+    max_inner: int = 20  # L-BFGS iterations per ICP round
+    tol: float = 5e-3  # stop when the data RMS changes by less than this fraction in a round
+    decrease_tol: float = 1e-5  # stop when the predicted remaining decrease is below this × F after a round
+    noise: float | None = None  # mm: the scan's noise, if known; a data RMS at or below it stops the fit
+    inner_tol: float = 1e-6  # stop an inner solve when its predicted remaining decrease is below this × F
     cutoff: float | None = None  # mm: points farther than this from the surface are ignored
     normal_angle: float | None = 60.0  # degrees: max angle between data normal and surface normal
     robust: str = "none"  # none | huber | cauchy | tukey (IRLS in the outer loop)
     robust_scale: float = 1.0  # mm
-    exclude_boundary: bool = True  # ignore points whose closest point is on the group's boundary
-    sliding: float = 1.0  # weight of a residual's tangential part (1: point-to-point; < 1: the surface may
-    # slide along itself between re-projections; points on a free edge slide only along the edge): see _metric
+    exclude_boundary: bool | str = "auto"  # points whose closest point is on the group's free edge: True
+    # excludes them, False keeps them, auto keeps those within edge_width noise widths of the surface
+    edge_width: float = 3.0  # the auto rule's width, in robust noise widths of the interior points
+    sliding: float = 1.0  # data="point" only: weight of a residual's tangential part (1: point-to-point)
     resolution: int = 8  # projection seed tessellation per face
     history_size: int = 20
     divergence_factor: float = 1e3  # objective above this × its initial value means divergence
     check_samples: int = 6  # per-direction samples for the inverted-element check
-    preconditioner: str = "auto"  # full | node | auto (full up to full_limit free unknowns): see fit_surface
-    full_limit: int = 3000  # most free scalar unknowns (3 per free parameter row) for the full preconditioner
+    preconditioner: str = "auto"  # auto | banded | sparse | dense | node (facemorph.precondition)
 
     def __post_init__(self) -> None:
-        for name in ("volume_global", "volume_local", "volume_smoothing", "attachment_weight", "robust_scale", "inner_tol"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("volume_global", "volume_local", "volume_smoothing", "through_thickness", "attachment_weight",
+                     "robust_scale", "inner_tol", "tol", "decrease_tol", "edge_width", "divergence_factor"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {v}")
+        for name in ("alpha", "beta"):
+            if any(not math.isfinite(a) or a < 0 for a in getattr(self, name)):
+                raise ValueError(f"{name} must be finite numbers >= 0, got {getattr(self, name)}")
+        for name in ("cutoff", "noise", "normal_angle"):
+            v = getattr(self, name)
+            if v is not None and (not math.isfinite(v) or v <= 0):
+                raise ValueError(f"{name} must be a finite number > 0 (or null), got {v}")
         if self.max_outer < 1 or self.max_inner < 1:
             raise ValueError("max_outer and max_inner must be >= 1")
+        if self.resolution < 1 or self.history_size < 1 or self.check_samples < 1:
+            raise ValueError("resolution, history_size and check_samples must be >= 1")
         if not 0.0 <= self.sliding <= 1.0:
             raise ValueError(f"sliding must be in [0, 1], got {self.sliding}")
-        if self.preconditioner not in ("auto", "full", "node"):
-            raise ValueError(f"preconditioner must be auto, full or node, got {self.preconditioner!r}")
+        if self.data not in ("surface", "point"):
+            raise ValueError(f"data must be surface or point, got {self.data!r}")
+        if self.smoothing_units not in ("relative", "xi"):
+            raise ValueError(f"smoothing_units must be relative or xi, got {self.smoothing_units!r}")
+        if self.robust not in ("none", "huber", "cauchy", "tukey"):
+            raise ValueError(f"robust must be none, huber, cauchy or tukey, got {self.robust!r}")
+        if self.exclude_boundary not in (True, False, "auto"):
+            raise ValueError(f"exclude_boundary must be true, false or auto, got {self.exclude_boundary!r}")
+        from .precondition import KINDS
+
+        if self.preconditioner not in KINDS:
+            raise ValueError(f"preconditioner must be one of {', '.join(KINDS)}, got {self.preconditioner!r}")
 
 
 @dataclass
@@ -107,6 +166,11 @@ class FitResult:
     metrics: dict
     history: list[dict] = field(default_factory=list)
     options: FitOptions | None = None
+
+    @property
+    def converged(self) -> bool:
+        """Whether the fit stopped on a convergence test (not on ``max_outer``)."""
+        return bool(self.metrics.get("converged"))
 
     def summary(self) -> dict:
         return dict(self.metrics)
@@ -150,30 +214,86 @@ def projection_metrics(proj, weights: Tensor | None = None) -> dict:
     }
 
 
-def _weights(proj, opts: FitOptions, base: Tensor | None, normals: Tensor | None) -> Tensor:
-    w = torch.ones_like(proj.distance) if base is None else base.to(proj.distance).clone()
-    if opts.exclude_boundary:
-        w = w * (~proj.on_boundary).to(w)
-    if opts.cutoff is not None:
-        w = w * (proj.distance <= opts.cutoff).to(w)
+# ---------------------------------------------------------------------------------------------- data weights
+def _select(proj, opts: FitOptions, base: Tensor, normals: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    """Which points a fit uses, decided once on the projection onto the reference: weights ``(B, N)``
+    (``base`` where used, else 0) and per subject how many points beyond the group's free edge were kept
+    and excluded ``(B,)``.
+
+    The boundary rule: ``exclude_boundary=True`` excludes every point whose closest point is on the group's
+    free edge, ``False`` keeps them, ``"auto"`` decides per edge of a face: where the points beyond it lie
+    within ``edge_width`` widths σ of the surface (the scan covers exactly the model's skin there, and the
+    edge may still have to move) they are kept; where more than a quarter of them lie farther (the scan
+    extends past the model there: neck, ears, hair) all of them are excluded. σ is the interior points'
+    robust scale (1.4826 × their median distance: on the reference it includes the misfit; at least
+    ``noise`` when given).
+    The normal test drops points whose normal is more than ``normal_angle`` from the surface's. The
+    selection is not revisited by later rounds: a fit that could drop the points it fits worst would slide
+    its surface away from them.
+    """
+    w = base.to(proj.distance).clone()
+    onb = proj.on_boundary & (w > 0)
+    if opts.exclude_boundary is True:
+        keep_edge = torch.zeros_like(onb)
+    elif opts.exclude_boundary is False:
+        keep_edge = onb
+    else:
+        inner = (w > 0) & ~proj.on_boundary
+        d = torch.where(inner, proj.distance, torch.full_like(proj.distance, float("nan")))
+        sigma = 1.4826 * torch.nanmedian(d, dim=-1).values
+        if opts.noise is not None:
+            sigma = torch.clamp(sigma, min=opts.noise)
+        thr = torch.nan_to_num(opts.edge_width * sigma, nan=float("inf"))
+        near = proj.distance <= thr[:, None]
+        # The face edge each point lies beyond (u = 0, u = 1, v = 0, v = 1: the first one its uv touches).
+        uv = proj.uv
+        eps = 1e-9
+        side = torch.stack([uv[..., 0] <= eps, uv[..., 0] >= 1 - eps, uv[..., 1] <= eps, uv[..., 1] >= 1 - eps], -1)
+        side = side.to(torch.int64).argmax(-1)
+        B = w.shape[0]
+        key = ((torch.arange(B, device=w.device)[:, None] * (8 * prob_elements(proj)) + proj.elements * 8 + proj.faces)
+               * 4 + side)
+        k_on, k_far = key[onb], (onb & ~near)[onb].to(w)
+        if len(k_on):
+            uniq, inv = torch.unique(k_on, return_inverse=True)
+            frac = torch.zeros(len(uniq), dtype=w.dtype, device=w.device).index_add_(0, inv, k_far)
+            frac = frac / torch.bincount(inv, minlength=len(uniq)).to(w)
+            ok_edge = torch.zeros_like(onb)
+            ok_edge[onb] = (frac <= 0.25)[inv]
+            keep_edge = onb & near & ok_edge
+        else:
+            keep_edge = onb
+    w = w * (~proj.on_boundary | keep_edge).to(w)
     if normals is not None and opts.normal_angle is not None:
         cos = (normals * proj.normal).sum(-1) / normals.norm(dim=-1).clamp(min=1e-300)
         w = w * (cos >= math.cos(math.radians(opts.normal_angle))).to(w)
+    return w, (keep_edge & (w > 0)).sum(-1), (onb & ~keep_edge).sum(-1)
+
+
+def prob_elements(proj) -> int:
+    """An upper bound of the element indices of a projection (for keys that combine subject and element)."""
+    return int(proj.elements.max()) + 1 if proj.elements.numel() else 1
+
+
+def _weights(proj, opts: FitOptions, selected: Tensor) -> Tensor:
+    """A round's weights ``(B, N)``: the selected points' (:func:`_select`), less those beyond the cut-off,
+    times the robust loss's IRLS weights."""
+    w = selected.to(proj.distance)
+    if opts.cutoff is not None:
+        w = w * (proj.distance <= opts.cutoff).to(w)
     if opts.robust != "none":
         w = w * robust_weights(proj.distance, opts.robust, opts.robust_scale)
     return w
 
 
 def _metric(proj, sliding: float) -> Tensor:
-    """Per-point residual metrics ``G`` ``(..., N, 3, 3)`` of the sliding data term, ``rᵀ G r`` with
-    ``r = x(e, ξ) − p``.
+    """Per-point residual metrics ``G`` ``(..., N, 3, 3)``, ``rᵀ G r`` with ``r = x(e, ξ) − p``.
 
     Inside the group ``G = n nᵀ + s² (I − n nᵀ)``: the residual's part along the surface normal ``n`` counts
-    fully and its tangential part with weight ``s²``. A point-to-point term (``s = 1``) anchors each point to
-    the material point it projected to, which resists the surface's sliding along itself until the next
-    re-projection: ICP then creeps over many rounds (a mesh edge growing towards data beyond it moves a
-    fraction of the way per round). Points beyond a free edge (closest point on it) keep their full
-    residual across the edge and slide only along it, ``G = I − (1 − s²) t tᵀ``; at a corner ``G = I``.
+    fully and its tangential part with weight ``s²``. Points beyond a free edge (closest point on it) keep
+    their full residual across the edge and slide only along it, ``G = I − (1 − s²) t tᵀ``; at a corner
+    ``G = I``. With ``s = 0`` this is the Gauss–Newton Hessian of the squared distance to the surface (the
+    normal projector, or the projector across the edge): the point-to-surface term's.
     """
     n, t = proj.normal, proj.edge_tangent
     eye = torch.eye(3, dtype=n.dtype, device=n.device)
@@ -183,176 +303,400 @@ def _metric(proj, sliding: float) -> Tensor:
     return torch.where(proj.on_boundary[..., None, None], edge, inside)
 
 
-def _volume_jacobian_rows(ref: HermiteMesh, u: Tensor, dofs: Tensor | None = None) -> Tensor:
-    """∂J/∂X_e ``(E, G, 3, L)`` at the 5-point Gauss points: ∂J/∂X[l, c] = Σ_i cof(∂x/∂ξ)[c, i] ∂B_l/∂ξ_i
-    (over the local DOFs ``dofs``, default all)."""
-    dB, _ = ref._gauss_first(5, dofs)  # (G, 3, L)
-    Jm = gauss_dx_dxi(dB, ref.element_dofs(u, dofs))  # (E, G, 3, 3)
-    cof = torch.linalg.det(Jm)[..., None, None] * torch.linalg.inv(Jm).transpose(-1, -2)
-    return cof @ dB  # (E, G, 3, L): [c, l]
+# ---------------------------------------------------------------------------------------------- volume GN
+def _volume_jacobian_rows(ref: HermiteMesh, u: Tensor, dofs: Tensor | None = None, order: int = 5) -> Tensor:
+    """∂J/∂X_e ``(E, G, L, 3)`` at the ``order``-point Gauss points: ∂J/∂X[l, c] = Σ_i cof(∂x/∂ξ)[c, i] ∂B_l/∂ξ_i
+    (over the local DOFs ``dofs``, default all); rows ``(l, c)`` as the coupled blocks'."""
+    dB, _ = ref.gauss_first(order, dofs)  # (G, 3, L)
+    Jm = gauss_dx_dxi(dB, ref.element_dofs(u, dofs))  # (E, G, 3, 3), columns ∂x/∂ξ_i
+    # The cofactor matrix by cross products of the columns (det · inverse-transpose, without an inverse).
+    c0, c1, c2 = Jm.unbind(-1)
+    cof = torch.stack([torch.linalg.cross(c1, c2, dim=-1), torch.linalg.cross(c2, c0, dim=-1),
+                       torch.linalg.cross(c0, c1, dim=-1)], -1)  # (E, G, 3 [c], 3 [i])
+    return torch.einsum("egci,gil->eglc", cof, dB)
 
 
-def _volume_gauss_newton(ref: HermiteMesh, u0: Tensor, J0: Tensor, gw: Tensor, V0: Tensor, k_local: float, k_global: float,
-                         dofs: Tensor | None = None) -> Tensor:
-    """Element blocks ``(E, L, L)`` of the Gauss–Newton Hessian of the volume terms (coordinates averaged).
-
-    The global term's coupling between elements is dropped (only its element-local part is kept): this is a
-    preconditioner, not the Hessian. One batched matmul per element (the rows weighted by √c).
-    """
-    dJ = _volume_jacobian_rows(ref, u0, dofs)  # (E, G, 3, L)
-    E, G, _, L = dJ.shape
-    c_loc = 2 * k_local * gw / (J0 * V0) / 3  # local term Σ_g k w_g (J_g − J0_g)² / (J0_g V0), coordinates averaged
-    A = (dJ * c_loc.sqrt()[..., None, None]).reshape(E, G * 3, L)
-    H = A.transpose(1, 2) @ A
+def _volume_gauss_newton(ref: HermiteMesh, u: Tensor, k_local: float, k_global: float, dofs: Tensor | None = None,
+                         order: int | None = None, reference: tuple[Tensor, Tensor, Tensor] | None = None,
+                         dtype: torch.dtype | None = None) -> Tensor:
+    """Element blocks ``(E, L·3, L·3)`` of the volume terms' Gauss–Newton Hessian at ``u``, coordinates
+    coupled (the incompressible motions, e.g. stretch in x with contraction in y, live in that coupling),
+    by the ``order``-point Gauss rule (default :data:`GN_ORDER`). The global term's coupling between
+    elements is dropped (its element-local part is kept): this is a preconditioner, not the Hessian.
+    ``reference``: :func:`~facemorph.objective.reference_jacobians` of ``ref`` at that order, if at hand;
+    ``dtype``: the blocks' precision (the products are formed in it)."""
+    order = GN_ORDER if order is None else order
+    J0, gw, V0 = reference_jacobians(ref, order) if reference is None else reference
+    dJ = _volume_jacobian_rows(ref, u, dofs, order).flatten(-2)  # (E, G, L·3), rows (l, c)
+    dt = dJ.dtype if dtype is None else dtype
+    E, n = dJ.shape[0], dJ.shape[-1]
+    if k_local:
+        A = (dJ * (2 * k_local * gw / (J0 * V0)).sqrt()[..., None]).to(dt)
+        H = A.transpose(1, 2) @ A
+    else:
+        H = torch.zeros(E, n, n, dtype=dt, device=dJ.device)
     if k_global:
-        gvec = (gw[None, :, None, None] * dJ).sum(1) / V0  # (E, 3, L)
-        H = H + (2 * k_global / 3) * gvec.transpose(1, 2) @ gvec
+        gvec = ((gw[None, :, None] * dJ).sum(1) / V0).to(dt)  # (E, L·3)
+        H = H + 2 * k_global * gvec[:, :, None] * gvec[:, None, :]
     return H
 
 
-def _volume_gauss_newton_full(ref: HermiteMesh, u: Tensor, J0: Tensor, gw: Tensor, V0: Tensor, k_local: float,
-                              dofs: Tensor | None = None) -> Tensor:
-    """Element blocks ``(E, L·3, L·3)`` of the local volume term's Gauss–Newton Hessian at ``u``, coordinates
-    coupled (the incompressible motions, e.g. stretch in x with contraction in y, live in that coupling)."""
-    dJ = _volume_jacobian_rows(ref, u, dofs).transpose(-1, -2).flatten(-2)  # (E, G, L·3), rows (l, c)
-    c_loc = 2 * k_local * gw / (J0 * V0)  # (E, G)
-    A = dJ * c_loc.sqrt()[..., None]
-    return A.transpose(1, 2) @ A
+# ---------------------------------------------------------------------------------------------- set-up
+def _pad(rows: Sequence[Tensor | None], n: int, width: tuple[int, ...], fill, dtype, device) -> Tensor:
+    """Stack per-subject tensors ``(n_b, *width)`` into ``(B, n, *width)``, padding with ``fill``."""
+    out = torch.full((len(rows), n, *width), fill, dtype=dtype, device=device)
+    for b, r in enumerate(rows):
+        if r is not None and len(r):
+            out[b, : len(r)] = torch.as_tensor(r, dtype=dtype, device=device)
+    return out
 
 
-def _global_volume_gradient(ref: HermiteMesh, u: Tensor, gw: Tensor, V0: Tensor) -> Tensor:
-    """∂V/∂u / V₀ ``(P, 3)``: the global term's Gauss–Newton Hessian is 2 k g gᵀ."""
-    uu = u.detach().clone().requires_grad_(True)
-    V = ref.volume(5, params=uu)
-    (g,) = torch.autograd.grad(V, uu)
-    return g / V0
+def _per_subject_mean(q: ElementQuadratic, wsum: Tensor) -> ElementQuadratic:
+    """A batched sum form ``(B, ...)`` divided by each subject's total weight: a weighted mean (mm²)."""
+    s = 1.0 / wsum.clamp_min(1e-300)
+    return ElementQuadratic(q.H * s[:, None, None, None], q.b * s[:, None, None, None], q.c * s, 1.0, None, q.dofs)
 
 
-def _full_plan(ref: HermiteMesh, free: Tensor, dofs: Tensor | None = None) -> dict[str, Tensor]:
-    """Where each local pair (l, m) of the element blocks (over the local DOFs ``dofs``, default all) lands
-    in the dense matrix over the free rows: fixed by the mesh, built once per fit. A pair's 3 × 3 coordinate
-    block then goes to rows ``3·r + c`` (``r`` the free row's position, ``c`` the coordinate: row-major like
-    ``u[free]``)."""
-    idx, coef = ref.dof_map(dofs)
-    E, L, J = idx.shape
+def _take(proj, idx: Tensor):
+    """The projection of the points ``idx`` (of one subject: ``proj`` has batch 1)."""
+    return type(proj)(*[t.index_select(1, idx) for t in proj])
+
+
+@dataclass
+class _Problem:
+    """What a fit holds fixed over its rounds (built once by :func:`_prepare`)."""
+
+    opts: FitOptions
+    ref: HermiteMesh
+    pts: Tensor  # (B, N, 3)
+    base_w: Tensor  # (B, N): 0 on padding rows
+    normals: Tensor | None
+    n_pts: list[int]
+    faces: np.ndarray
+    free: Tensor
+    u0: Tensor  # (P, 3)
+    live: Tensor | None
+    J0: Tensor
+    gw: Tensor
+    V0: Tensor
+    quad: ElementQuadratic  # smoothing (+ attachments), unshifted, (B,)-batched when there are attachments
+    attach: ElementQuadratic | None
+    smooth: ElementQuadratic
+    pattern: object  # facemorph.precondition.HessianPattern
+    length: float
+    k_local: float
+    k_global: float
+    gn_reference: tuple[Tensor, Tensor, Tensor]  # reference Jacobians at the Gauss–Newton blocks' rule
+    quad_blocks: Tensor | None = None  # the quadratic terms' Hessian as coupled blocks (B or 1, E, 3L, 3L)
+    selected: Tensor | None = None  # (B, N) the points in use and their weights (_select), set by fit_surfaces
+    edge_counts: tuple | None = None  # kept / excluded points beyond the free edge (B,) each
+
+    def __post_init__(self) -> None:
+        H = self.quad.coupled_hessian() * (2 * self.quad.scale)
+        self.quad_blocks = H if H.dim() == 4 else H[None]
+
+    @property
+    def B(self) -> int:
+        return self.pts.shape[0]
+
+    @property
+    def nf(self) -> int:
+        return len(self.free)
+
+    def params(self, x: Tensor) -> Tensor:
+        """Parameters ``(B, P, 3)`` from the free unknowns ``x`` ``(B, nf·3)``."""
+        B = x.shape[0]
+        return self.u0.expand(B, *self.u0.shape).index_copy(1, self.free, x.reshape(B, self.nf, 3))
+
+    def unknowns(self, u: Tensor) -> Tensor:
+        return u[:, self.free].reshape(u.shape[0], -1)
+
+    def volume(self, u: Tensor, with_min: bool = False):
+        """The volume terms' weighted sum ``(B,)`` (and the smallest J/J₀ at the Gauss points), or None."""
+        if not (self.k_local or self.k_global):
+            return (None, None) if with_min else None
+        g, l, rmin = volume_terms(self.ref, u, self.J0, self.gw, self.V0, with_min=True, dofs=self.live)
+        f = self.k_global * g + self.k_local * l
+        return (f, rmin) if with_min else f
+
+
+def _prepare(mesh, points, opts, weights, normals, attachments, initial, device, dtype) -> tuple[_Problem, Tensor]:
+    """Check the inputs and build the fixed parts of the fit; returns them and the start ``(B, P, 3)``."""
+    from .precondition import HessianPattern
+
+    ref = mesh.to(device=device, dtype=dtype)
+    if ref.batch_shape != ():
+        raise MeshError("the template must be one mesh (the subjects are the batch)")
+    if ref.dim != 3:
+        raise MeshError(f"the fit needs a volume (3-D) mesh, got dimension {ref.dim}")
+    B = len(points)
+    if B == 0:
+        raise MeshError("no subjects to fit")
+
+    def per(seq, name):
+        if seq is None:
+            return [None] * B
+        seq = list(seq)
+        if len(seq) != B:
+            raise MeshError(f"{name}: {len(seq)} entries for {B} subjects")
+        return seq
+
+    weights, normals, attachments, initial = (per(weights, "weights"), per(normals, "normals"),
+                                              per(attachments, "attachments"), per(initial, "initial"))
     dev = ref.device
-    nf = len(free)
-    pos = torch.full((ref.n_params,), -1, dtype=torch.long, device=dev)
-    pos[free] = torch.arange(nf, device=dev)
-    prow = pos[idx]  # (E, L, J)
-    flat = torch.arange(E * L * L, device=dev).reshape(E, L, L)
-    src, dst, val = [], [], []
-    for j in range(J):
-        for k in range(J):
-            c = coef[:, :, j, None] * coef[:, None, :, k]
-            pr, pc = prow[:, :, j, None], prow[:, None, :, k]
-            keep = (c != 0) & (pr >= 0) & (pc >= 0)
-            src.append(flat[keep])
-            dst.append((pr * nf + pc).expand_as(keep)[keep])
-            val.append(c[keep])
-    ff = (3 * free[:, None] + torch.arange(3, device=dev)).reshape(-1)
-    src_t = torch.cat(src)
-    # Flat positions of each kept pair's 3 × 3 block in (E, L·3, L·3) blocks: entry (e, (l, c), (m, d)).
-    e, lm = src_t // (L * L), src_t % (L * L)
-    c, d = torch.arange(3, device=dev).repeat_interleave(3), torch.arange(3, device=dev).repeat(3)
-    rows = (e * L + lm // L)[:, None] * 3 + c
-    gather = (rows * (3 * L) + (lm % L)[:, None] * 3 + d).reshape(-1)
-    return {"gather": gather, "dst": torch.cat(dst), "coef": torch.cat(val), "nf": torch.tensor(nf), "ff": ff}
+    pts_l = []
+    for b, pb in enumerate(points):
+        pb = torch.as_tensor(pb, dtype=dtype, device=dev)
+        who = f"subject {b}: " if B > 1 else ""
+        if pb.dim() != 2 or pb.shape[1] != 3 or pb.shape[0] == 0:
+            raise MeshError(f"{who}points must have shape (N, 3) with N > 0, got {tuple(pb.shape)}")
+        if not bool(torch.isfinite(pb).all()):
+            bad = torch.nonzero(~torch.isfinite(pb).all(-1)).reshape(-1)
+            raise MeshError(f"{who}{len(bad)} data point(s) are not finite (NaN/inf), first indices {bad[:10].tolist()}")
+        if weights[b] is not None:
+            wb = torch.as_tensor(weights[b], dtype=dtype)
+            if wb.shape != (len(pb),) or not bool(torch.isfinite(wb).all()) or bool((wb < 0).any()):
+                raise MeshError(f"{who}weights must be {len(pb)} finite values >= 0")
+        pts_l.append(pb)
+    n_pts = [len(pb) for pb in pts_l]
+    N = max(n_pts)
+    # Padding rows repeat the subject's first point with weight 0: they project like real points and
+    # contribute nothing.
+    pts = torch.stack([torch.cat([pb, pb[:1].expand(N - len(pb), 3)]) for pb in pts_l])
+    real = torch.arange(N, device=dev)[None, :] < torch.as_tensor(n_pts, device=dev)[:, None]
+    base_w = real.to(dtype) * _pad(weights, N, (), 1.0, dtype, dev)
+    nrm = None if all(x is None for x in normals) else _pad(normals, N, (3,), 0.0, dtype, dev)
+    faces = ref.faces_of(opts.group)
+    ref.check_inverted(opts.check_samples)
+    u0 = ref.params.detach().clone()
+    free = torch.as_tensor(free_rows(ref, opts.fixed), device=dev)
+    if len(free) == 0:
+        raise MeshError("every parameter is held fixed: nothing to fit")
+    u_start = u0.expand(B, *u0.shape).clone()
+    for b, init in enumerate(initial):
+        if init is None:
+            continue
+        init = torch.as_tensor(init, dtype=dtype, device=dev).detach()
+        if init.shape != u0.shape or not bool(torch.isfinite(init).all()):
+            raise MeshError(f"initial parameters must be finite with shape {tuple(u0.shape)}, got {tuple(init.shape)}")
+        u_start[b] = u0.index_copy(0, free, init[free])
+        ref.with_params(u_start[b]).check_inverted(opts.check_samples)
+    J0, gw, V0 = reference_jacobians(ref)
+    # Forms over the mesh's live local DOFs: without cross derivatives half of a tricubic element's are zero.
+    live = ref.live_dofs()
+    rel = opts.smoothing_units == "relative"
+    ell = length_scale(ref, faces)
+    length = ell if rel else None
+    smooth = smoothing_term(ref, faces, opts.alpha, opts.beta, dofs=live, length=length).unshifted(ref)
+    if opts.volume_smoothing:
+        smooth = smooth + volume_smoothing_term(ref, opts.volume_smoothing, opts.volume_smoothing, dofs=live,
+                                                length=length).unshifted(ref)
+    if opts.through_thickness:
+        dirs = np.unique((faces[:, 1] - 1) // 2)
+        if len(dirs) != 1:
+            raise MeshError(f"through_thickness needs the faces of group {opts.group!r} to share one ξ direction "
+                            f"(the wall's); they lie across directions {sorted((dirs + 1).tolist())}")
+        smooth = smooth + through_thickness_term(ref, opts.through_thickness, int(dirs[0]), length=length,
+                                                 dofs=live).unshifted(ref)
+    attach = None
+    if any(a is not None for a in attachments):
+        A = max(len(a[0]) for a in attachments if a is not None)
+        ae = _pad([None if a is None else a[0] for a in attachments], A, (), 0, torch.long, dev)
+        axi = _pad([None if a is None else a[1] for a in attachments], A, (3,), 0.5, dtype, dev)
+        at = _pad([None if a is None else a[2] for a in attachments], A, (3,), 0.0, dtype, dev)
+        aw = _pad([None if a is None else torch.ones(len(a[0])) for a in attachments], A, (), 0.0, dtype, dev)
+        q = quadratic_from_points(ref, ae, axi, at, aw, dofs=live)
+        attach = _per_subject_mean(q, aw.sum(-1) / opts.attachment_weight)
+    quad = smooth if attach is None else attach + ElementQuadratic(smooth.H[None], smooth.b[None], smooth.c[None],
+                                                                   dofs=live)
+    kv = ell**2 if rel else 1.0
+    prob = _Problem(opts, ref, pts, base_w, nrm, n_pts, faces, free, u0, live, J0, gw, V0, quad, attach, smooth,
+                    HessianPattern(ref, free, live), ell, opts.volume_local * kv, opts.volume_global * kv,
+                    reference_jacobians(ref, GN_ORDER))
+    return prob, u_start
 
 
-def _dense(plan: dict[str, Tensor], blk: Tensor) -> Tensor:
-    """The dense ``(3·nf, 3·nf)`` matrix of element blocks ``(E, L·3, L·3)`` (rows ``(l, c)``) over the free
-    unknowns: each local pair's 3 × 3 block scattered once (:func:`_full_plan`)."""
-    nf = int(plan["nf"])
-    pairs = blk.reshape(-1).index_select(0, plan["gather"]).reshape(-1, 9)  # only the kept pairs
-    D = torch.zeros(nf * nf, 9, dtype=blk.dtype, device=blk.device)
-    D.index_add_(0, plan["dst"], pairs * plan["coef"][:, None])
-    return D.reshape(nf, nf, 3, 3).permute(0, 2, 1, 3).reshape(3 * nf, 3 * nf)
+# ---------------------------------------------------------------------------------------------- one round
+class _SurfaceData:
+    """The point-to-surface data term of one round: the points' weights are the round's; their closest
+    points are renewed at every evaluation (:class:`~facemorph.projection.SurfaceTracker`, from the last
+    ones)."""
+
+    def __init__(self, prob: _Problem, proj, w: Tensor) -> None:
+        from .projection import SurfaceTracker
+
+        self.prob, self.w = prob, w
+        self.wsum = w.sum(-1).clamp_min(1e-300)
+        self.idx = None
+        self.full = proj
+        if prob.B == 1:  # only the points in use are re-projected
+            self.idx = torch.nonzero(w[0] > 0).reshape(-1)
+            proj = _take(proj, self.idx)
+            self.pts, self.wu = prob.pts[:, self.idx], w[:, self.idx]
+        else:
+            self.pts, self.wu = prob.pts, w
+        self.tracker = SurfaceTracker(prob.ref.with_params(prob.u0.expand(prob.B, *prob.u0.shape)), self.pts, proj,
+                                      prob.faces)
+
+    @property
+    def proj(self):
+        return self.tracker.projection()
+
+    def __call__(self, u: Tensor) -> Tensor:
+        self.tracker.update(u)
+        return self.tracker.data_term(u, self.wu) / self.wsum
 
 
-def _full_preconditioner(
-    plan: dict[str, Tensor], Hq: Tensor | None, Hv: Tensor | None, gvol: Tensor | None,
-    Hq_dense: Tensor | None = None,
-) -> dict[str, Tensor] | None:
-    """Dense Cholesky factor of the Hessian approximation over every free scalar unknown (3 per free row).
-
-    ``Hq`` ``(E, L·3, L·3)`` are the quadratic terms' coupled Hessian blocks (rows ``(l, c)``; a separable
-    form's are ``H ⊗ I₃``: :meth:`ElementQuadratic.coupled_hessian`), ``Hv`` the volume term's Gauss–Newton
-    blocks, ``gvol`` ``(P, 3)`` the scaled global volume gradient (a rank-one term); ``plan`` from
-    :func:`_full_plan`. Returns ``U = Lᵀ`` (upper) with ``L Lᵀ = H``: the change of variables y = U Δu makes
-    the inner problem's Hessian close to the identity; and ``Hq``, the quadratic terms' exact dense Hessian
-    ``(n, n)`` (the inner solve evaluates them with it: one matrix-vector product per evaluation).
-    ``None`` if the matrix is not positive definite even with a diagonal shift (the caller falls back to
-    node blocks). ``Hq_dense``, when given (the same round's quadratic terms), is used instead of ``Hq``.
-    """
-    if Hq_dense is None:
-        Hq_dense = _dense(plan, Hq)
-    dev, dt = Hq_dense.device, Hq_dense.dtype
-    Hf = Hq_dense + _dense(plan, Hv) if Hv is not None else Hq_dense.clone()
-    if gvol is not None:
-        g = gvol.reshape(-1)[plan["ff"]]
-        Hf = Hf + g[:, None] * g[None, :]
-    d = torch.diagonal(Hf)  # a view: the shifts below are added in place
-    scale = d[d > 0].mean() if bool((d > 0).any()) else torch.tensor(1.0, dtype=dt, device=dev)
-    d.add_(torch.where(d > 1e-12 * scale, torch.zeros_like(d), scale * torch.ones_like(d)))
-    added = 0.0
-    for shift in (1e-12, 1e-9, 1e-6, 1e-3):
-        d.add_((shift - added) * scale)
-        added = shift
-        Lc, info = torch.linalg.cholesky_ex(Hf)
-        if int(info) == 0:
-            return {"U": Lc.transpose(0, 1).contiguous(), "Hq": Hq_dense}
-    return None
+def _expand(prob: _Problem, data: "_SurfaceData", proj):
+    """A surface data term's current projection for all points (it may hold the used points only)."""
+    if data.idx is None:
+        return proj
+    full = data.full
+    return type(full)(*[f.index_copy(1, data.idx, p) for f, p in zip(full, proj)])
 
 
-def _node_block_preconditioner(ref: HermiteMesh, free: Tensor, H: Tensor) -> dict[str, Tensor]:
-    """Per-node blocks of ``Mᵀ blockdiag(H_e) M`` over the free rows, factorised: ``S = L⁻ᵀ`` ``(Nn, K, K)``.
-
-    Entries coupling two different nodes are dropped. Rows without curvature get a unit diagonal scaled to
-    the mean curvature, so the change of variables stays well defined.
-    """
-    E, L, _ = H.shape
-    nn, nl = 2**ref.dim, ref.n_labels
-    J = ref.dof_index.shape[-1]
-    dev, dt = H.device, H.dtype
-    Hd = torch.diagonal(H.reshape(E, nn, nl, nn, nl), dim1=1, dim2=3).permute(0, 3, 1, 2)  # (E, nn, nl, nl)
-    idx = ref.dof_index.reshape(E, nn, nl, J)
-    coef = ref.dof_coef.reshape(E, nn, nl, J)
-    vals = coef[:, :, :, None, :, None] * coef[:, :, None, :, None, :] * Hd[..., None, None]  # (E,nn,nl,nl,J,J)
-    prow = idx[:, :, :, None, :, None].expand_as(vals)
-    pcol = idx[:, :, None, :, None, :].expand_as(vals)
-    free_np = free.cpu().numpy()
-    pos = np.full(ref.n_params, -1, dtype=np.int64)
-    pos[free_np] = np.arange(len(free_np))
-    node = ref.param_node[free_np]
-    order = np.argsort(node, kind="stable")
-    rank = np.zeros(len(free_np), dtype=np.int64)
-    starts = np.searchsorted(node[order], node[order])
-    rank[order] = np.arange(len(free_np)) - starts
-    K = int(rank.max()) + 1 if len(rank) else 1
-    pos_t = torch.as_tensor(pos, device=dev)
-    node_t = torch.as_tensor(ref.param_node, device=dev)
-    rank_full = torch.zeros(ref.n_params, dtype=torch.long, device=dev)
-    rank_full[free] = torch.as_tensor(rank, device=dev)
-    keep = (vals != 0) & (pos_t[prow] >= 0) & (pos_t[pcol] >= 0) & (node_t[prow] == node_t[pcol])
-    n_k, r_k, c_k = node_t[prow[keep]], rank_full[prow[keep]], rank_full[pcol[keep]]
-    B = torch.zeros(ref.n_nodes, K, K, dtype=dt, device=dev)
-    B.index_put_((n_k, r_k, c_k), vals[keep], accumulate=True)
-    diag = torch.diagonal(B, dim1=-2, dim2=-1)
-    used = torch.zeros(ref.n_nodes, K, dtype=torch.bool, device=dev)
-    used[torch.as_tensor(node, device=dev), torch.as_tensor(rank, device=dev)] = True
-    mean_curv = diag[used & (diag > 0)].mean() if bool((used & (diag > 0)).any()) else torch.tensor(1.0, dtype=dt)
-    fill = torch.where(used & (diag > 1e-12 * mean_curv), torch.zeros_like(diag), mean_curv * torch.ones_like(diag))
-    B = B + torch.diag_embed(fill + 1e-10 * mean_curv)
-    Lc, info = torch.linalg.cholesky_ex(B)
-    if bool((info != 0).any()):  # not positive definite (should not happen): fall back to the diagonal
-        Lc = torch.diag_embed(torch.diagonal(B, dim1=-2, dim2=-1).clamp(min=float(mean_curv) * 1e-6).sqrt())
-    eye = torch.eye(K, dtype=dt, device=dev).expand_as(B)
-    S = torch.linalg.solve_triangular(Lc, eye, upper=False).transpose(-1, -2)
-    slot = torch.as_tensor(node * K + rank, device=dev)
-    return {"S": S, "slot": slot, "n_slots": ref.n_nodes * K}
+def _projector_vectors(proj) -> Tensor:
+    """``(B, N, 3, 3)`` vectors whose outer products sum to the point-to-surface Gauss–Newton metric of
+    :func:`_metric` with ``s = 0``: the normal inside the group; the normal and the in-plane normal of the
+    free edge beyond it; the three axes at a corner (zero vectors elsewhere)."""
+    n, t, onb = proj.normal, proj.edge_tangent, proj.on_boundary
+    edge = onb & (t.norm(dim=-1) > 0.5)
+    corner = onb & ~edge
+    m = torch.linalg.cross(n, t, dim=-1)
+    eye = torch.eye(3, dtype=n.dtype, device=n.device).expand(*n.shape[:-1], 3, 3)
+    V = torch.zeros(*n.shape[:-1], 3, 3, dtype=n.dtype, device=n.device)
+    V[..., 0, :] = torch.where(corner[..., None], eye[..., 0, :], n)
+    V[..., 1, :] = torch.where(corner[..., None], eye[..., 1, :], torch.where(edge[..., None], m, torch.zeros_like(m)))
+    V[..., 2, :] = torch.where(corner[..., None], eye[..., 2, :], torch.zeros_like(m))
+    return V
 
 
+def _data_blocks(prob: _Problem, proj, w: Tensor) -> Tensor:
+    """The round's data Hessian as coupled element blocks ``(B, E, 3L, 3L)``: exact for ``data="point"``,
+    the Gauss–Newton Hessian of the point-to-surface term for ``data="surface"``."""
+    if prob.opts.data == "point":
+        return 2 * _data_form(prob, proj, w).coupled_hessian()
+    from .objective import gauss_newton_blocks
+
+    H = gauss_newton_blocks(prob.ref, proj.elements, proj.xi, _projector_vectors(proj), w, prob.live)
+    return H * (2 / w.sum(-1).clamp_min(1e-300))[:, None, None, None]
+
+
+def _data_form(prob: _Problem, proj, w: Tensor) -> ElementQuadratic:
+    """The round's data form: the point-to-point (or sliding) term of ``data="point"``, or the Gauss–Newton
+    model of the point-to-surface term (the normal projector, or the projector across a free edge)."""
+    opts = prob.opts
+    sliding = 0.0 if opts.data == "surface" else opts.sliding
+    metric = _metric(proj, sliding) if sliding < 1 else None
+    q = quadratic_from_points(prob.ref, proj.elements, proj.xi, prob.pts, w, metric=metric, dofs=prob.live)
+    return _per_subject_mean(q, w.sum(-1))
+
+
+class _Preconditioners:
+    """One factorization per subject of the round's Gauss–Newton Hessian; ``apply`` acts on ``(B, n)``.
+
+    The blocks are assembled in float32 on the CPU: the factor is a preconditioner (L-BFGS corrects its
+    errors), it is factored in float32 (:class:`~facemorph.precondition.BandedCholesky`), and the products
+    of the volume term's rows, the largest part of its cost, run twice as fast."""
+
+    def __init__(self, prob: _Problem, u: Tensor, data_blocks: Tensor, active: Tensor) -> None:
+        from .precondition import factor
+
+        dt = torch.float32 if prob.ref.device.type == "cpu" else prob.ref.dtype
+        self.parts: list = [None] * prob.B
+        for b in range(prob.B):
+            if not bool(active[b]):
+                continue
+            blocks = data_blocks[b].to(dt) + prob.quad_blocks[min(b, len(prob.quad_blocks) - 1)].to(dt)
+            if prob.k_local or prob.k_global:
+                blocks += _volume_gauss_newton(prob.ref, u[b], prob.k_local, prob.k_global, prob.live,
+                                               reference=prob.gn_reference, dtype=dt)
+            self.parts[b] = factor(prob.opts.preconditioner, prob.pattern, prob.pattern.values(blocks))
+        kinds = {type(p).__name__ for p in self.parts if p is not None}
+        self.kind = ",".join(sorted(kinds))
+
+    def apply(self, q: Tensor) -> Tensor:
+        out = q.clone()
+        for b, p in enumerate(self.parts):
+            if p is not None:
+                out[b] = p.apply(q[b])
+        return out
+
+
+@dataclass
+class _Round:
+    """The state between rounds: parameters, the exact projection and weights there, and the data RMS."""
+
+    u: Tensor  # (B, P, 3)
+    proj: object
+    w: Tensor
+    metrics: list[dict]
+
+
+def _measure(prob: _Problem, u: Tensor, previous: _Round | None = None) -> _Round:
+    """Project the data onto the fitting faces exactly, weigh them, summarise (``previous``: the round
+    before, whose projection seeds the Newton solves: same result, fewer steps)."""
+    from .projection import project_to_faces
+
+    with torch.no_grad():
+        mesh = prob.ref.with_params(u)
+        start = None if previous is None else previous.proj
+        if prob.B == 1 and previous is not None:
+            # One subject: only the points in use are projected; the others keep their earlier projection.
+            idx = torch.nonzero(prob.selected[0] > 0).reshape(-1)
+            sub = project_to_faces(mesh, prob.pts[:, idx], faces=prob.faces, resolution=prob.opts.resolution,
+                                   start=_take(start, idx))
+            p = type(start)(*[f.index_copy(1, idx, q) for f, q in zip(start, sub)])
+        else:
+            p = project_to_faces(mesh, prob.pts, faces=prob.faces, resolution=prob.opts.resolution, start=start)
+    w = _weights(p, prob.opts, prob.selected)
+    return _Round(u, p, w, [projection_metrics(p.distance[b], w[b]) for b in range(prob.B)])
+
+
+def _objective_fn(prob: _Problem, data):
+    """``fun(x) -> (F, ∇F[, min J/J₀])`` over the free unknowns ``x`` ``(B, n)``, for :func:`~facemorph.lbfgs.lbfgs`."""
+
+    def fun(x: Tensor):
+        with torch.enable_grad():
+            xx = x.detach().requires_grad_(True)
+            u = prob.params(xx)
+            fd = data(prob.ref, u) if isinstance(data, ElementQuadratic) else data(u)
+            f = prob.quad(prob.ref, u).expand(x.shape[0]) + fd
+            vol, feas = prob.volume(u, with_min=True)
+            if vol is not None:
+                f = f + vol
+            (g,) = torch.autograd.grad(f.sum(), xx)
+        return (f.detach(), g) if feas is None else (f.detach(), g, feas)
+
+    return fun
+
+
+def _terms(prob: _Problem, state: _Round) -> dict[str, Tensor]:
+    """The objective's terms ``(B,)`` at a round's end, with its projections and weights (for the history)."""
+    u = state.u
+    B = u.shape[0]
+    if prob.opts.data == "surface":
+        fd = (state.w * state.proj.distance**2).sum(-1) / state.w.sum(-1).clamp_min(1e-300)
+    else:
+        fd = _data_form(prob, state.proj, state.w)(prob.ref, u)
+    out = {"data": fd, "smoothing": prob.smooth(prob.ref, u).expand(B)}
+    if prob.k_local or prob.k_global:
+        g, l = volume_terms(prob.ref, u, prob.J0, prob.gw, prob.V0, dofs=prob.live)
+        out["volume_global"] = prob.k_global * g
+        out["volume_local"] = prob.k_local * l
+    if prob.attach is not None:
+        out["attachment"] = prob.attach(prob.ref, u)
+    return {k: v.expand(B) for k, v in out.items()}
+
+
+def _data_term(prob: _Problem, state: _Round):
+    """The round's data term: the point-to-surface one (re-projected) or the point form."""
+    if prob.opts.data == "surface":
+        return _SurfaceData(prob, state.proj, state.w)
+    return _data_form(prob, state.proj, state.w)
+
+
+# ---------------------------------------------------------------------------------------------- drivers
 def fit_surface(
     mesh: HermiteMesh,
     points: Tensor,
@@ -383,7 +727,8 @@ def fit_surface(
         device, dtype: where and in what precision to fit (float64 on the CPU by default).
 
     Returns:
-        a :class:`FitResult` with the fitted mesh (same topology, ids and groups).
+        a :class:`FitResult` with the fitted mesh (same topology, ids and groups); ``metrics["converged"]``
+        and ``metrics["stop_reason"]`` (:data:`STOP_REASONS`) say why it stopped.
 
     Raises:
         MeshError: bad input (NaN points, missing group, no usable data).
@@ -407,21 +752,6 @@ def fit_surface(
     return res
 
 
-def _pad(rows: Sequence[Tensor | None], n: int, width: tuple[int, ...], fill, dtype, device) -> Tensor:
-    """Stack per-subject tensors ``(n_b, *width)`` into ``(B, n, *width)``, padding with ``fill``."""
-    out = torch.full((len(rows), n, *width), fill, dtype=dtype, device=device)
-    for b, r in enumerate(rows):
-        if r is not None and len(r):
-            out[b, : len(r)] = torch.as_tensor(r, dtype=dtype, device=device)
-    return out
-
-
-def _per_subject_mean(q: ElementQuadratic, wsum: Tensor) -> ElementQuadratic:
-    """A batched sum form ``(B, ...)`` divided by each subject's total weight: a weighted mean (mm²)."""
-    s = 1.0 / wsum.clamp_min(1e-300)
-    return ElementQuadratic(q.H * s[:, None, None, None], q.b * s[:, None, None, None], q.c * s, 1.0, None, q.dofs)
-
-
 def fit_surfaces(
     mesh: HermiteMesh,
     points: Sequence[Tensor],
@@ -441,14 +771,14 @@ def fit_surfaces(
     parameters): one projection, one objective evaluation and one inner solver call serve all subjects.
 
     Subjects are independent: each has its own data weights, attachment points, preconditioner, L-BFGS
-    history and line search (:mod:`facemorph.lbfgs`), ICP stopping test and failure checks. A subject
-    that converges or fails is held fixed while the others go on; a failure (divergence, inverted
-    elements) is returned in its place as a :class:`FitError` and does not stop the others.
+    history and line search (:mod:`facemorph.lbfgs`), stopping test and failure checks. A subject that
+    converges or fails is held fixed while the others go on; a failure (divergence, inverted elements) is
+    returned in its place as a :class:`FitError` and does not stop the others.
 
     Args are as for :func:`fit_surface`, each one a sequence with one entry per subject (``None`` entries
-    allowed); ``callback(b, record)`` is called after each subject's round. With ``measure_reference``
-    False and starts given (a caller that fits round by round and keeps the reference's metrics), the data
-    are not projected onto the reference: ``rms_initial`` / ``max_initial`` are then the start's.
+    allowed); ``callback(b, record)`` is called after each subject's round. ``measure_reference`` is kept for
+    callers of earlier versions: the data are always projected onto the reference (the points in use are
+    decided there), and ``rms_initial`` is always the reference's.
 
     Returns:
         one :class:`FitResult` or :class:`FitError` per subject, in order.
@@ -456,281 +786,101 @@ def fit_surfaces(
     Raises:
         MeshError: bad input (NaN points, missing group, no usable data for a subject: named by index).
     """
-    from .lbfgs import lbfgs
-    from .projection import project_to_faces
-
     opts = options or FitOptions()
     t_start = time.perf_counter()
-    ref = mesh.to(device=device, dtype=dtype)
-    if ref.batch_shape != ():
-        raise MeshError("the template must be one mesh (the subjects are the batch)")
-    B = len(points)
-    if B == 0:
-        raise MeshError("no subjects to fit")
-
-    def per(seq, name):
-        if seq is None:
-            return [None] * B
-        seq = list(seq)
-        if len(seq) != B:
-            raise MeshError(f"{name}: {len(seq)} entries for {B} subjects")
-        return seq
-
-    weights, normals, attachments = per(weights, "weights"), per(normals, "normals"), per(attachments, "attachments")
-    truth, initial = per(truth, "truth"), per(initial, "initial")
-    dev = ref.device
-    pts_l = []
-    for b, pb in enumerate(points):
-        pb = torch.as_tensor(pb, dtype=dtype, device=dev)
-        who = f"subject {b}: " if B > 1 else ""
-        if pb.dim() != 2 or pb.shape[1] != 3 or pb.shape[0] == 0:
-            raise MeshError(f"{who}points must have shape (N, 3) with N > 0, got {tuple(pb.shape)}")
-        if not bool(torch.isfinite(pb).all()):
-            bad = torch.nonzero(~torch.isfinite(pb).all(-1)).reshape(-1)
-            raise MeshError(f"{who}{len(bad)} data point(s) are not finite (NaN/inf), first indices {bad[:10].tolist()}")
-        pts_l.append(pb)
-    n_pts = [len(pb) for pb in pts_l]
-    N = max(n_pts)
-    # Padding rows repeat the subject's first point with weight 0: they project like real points and
-    # contribute nothing.
-    pts = torch.stack([torch.cat([pb, pb[:1].expand(N - len(pb), 3)]) for pb in pts_l])
-    real = torch.arange(N, device=dev)[None, :] < torch.as_tensor(n_pts, device=dev)[:, None]
-    base_w = real.to(dtype) * _pad(weights, N, (), 1.0, dtype, dev)
-    nrm = None if all(x is None for x in normals) else _pad(normals, N, (3,), 0.0, dtype, dev)
-    faces = ref.faces_of(opts.group)
-    ref.check_inverted(opts.check_samples)
-
-    u0 = ref.params.detach().clone()
-    free = torch.as_tensor(free_rows(ref, opts.fixed), device=dev)
-    if len(free) == 0:
-        raise MeshError("every parameter is held fixed: nothing to fit")
-    u_start = u0.expand(B, *u0.shape).clone()
-    for b, init in enumerate(initial):
-        if init is None:
-            continue
-        init = torch.as_tensor(init, dtype=dtype, device=dev).detach()
-        if init.shape != u0.shape or not bool(torch.isfinite(init).all()):
-            raise MeshError(f"initial parameters must be finite with shape {tuple(u0.shape)}, got {tuple(init.shape)}")
-        u_start[b] = u0.index_copy(0, free, init[free])
-        ref.with_params(u_start[b]).check_inverted(opts.check_samples)
-    J0, gw, V0 = reference_jacobians(ref)
-    # Forms over the mesh's live local DOFs: without cross derivatives half of a tricubic element's are zero.
-    live = ref.live_dofs()
-    smooth = smoothing_term(ref, faces, opts.alpha, opts.beta, dofs=live)
-    if opts.volume_smoothing:
-        smooth = (
-            smooth.unshifted(ref) + volume_smoothing_term(ref, opts.volume_smoothing, opts.volume_smoothing, dofs=live).unshifted(ref)
-        )
-    attach = None
-    if any(a is not None for a in attachments):
-        A = max(len(a[0]) for a in attachments if a is not None)
-        ae = _pad([None if a is None else a[0] for a in attachments], A, (), 0, torch.long, dev)
-        axi = _pad([None if a is None else a[1] for a in attachments], A, (3,), 0.5, dtype, dev)
-        at = _pad([None if a is None else a[2] for a in attachments], A, (3,), 0.0, dtype, dev)
-        aw = _pad([None if a is None else torch.ones(len(a[0])) for a in attachments], A, (), 0.0, dtype, dev)
-        q = quadratic_from_points(ref, ae, axi, at, aw, dofs=live)
-        attach = _per_subject_mean(q, aw.sum(-1) / opts.attachment_weight)
-
-    # Preconditioning: L-BFGS works on y with u_free = u_round_free + S y per subject, S S^T ≈ H⁻¹ for the
-    # round's Hessian approximation H (quadratic terms exact, volume terms Gauss–Newton): a dense Cholesky
-    # factor (S = U⁻¹) up to full_limit free unknowns, else per-node blocks (S = L⁻ᵀ per node). A node's
-    # value and derivatives are strongly coupled and differ in scale by element sizes, and the volume
-    # term couples coordinates and neighbouring nodes; without this the inner solves crawl.
-    use_full = opts.preconditioner == "full" or (opts.preconditioner == "auto" and 3 * len(free) <= opts.full_limit)
-    plan = _full_plan(ref, free, live) if use_full else None
-    pre: dict[str, Tensor] = {}
-
-    def one_preconditioner(quads: list[ElementQuadratic], u: Tensor, node: bool = False,
-                           Hq_dense: Tensor | None = None) -> dict[str, Tensor]:
-        # The Hessian of s·tr(XᵀHX) is 2sH: coupled blocks (E, 3L, 3L) for the full factor, each
-        # coordinate's mean block (E, L, L) for node blocks.
-        if use_full and not node:
-            Hq = None if Hq_dense is not None else sum(2 * q.scale * q.coupled_hessian() for q in quads)
-            Hv = _volume_gauss_newton_full(ref, u, J0, gw, V0, opts.volume_local, live) if opts.volume_local else None
-            gv = _global_volume_gradient(ref, u, gw, V0) * math.sqrt(2 * opts.volume_global) if opts.volume_global else None
-            full = _full_preconditioner(plan, Hq, Hv, gv, Hq_dense)
-            if full is not None:
-                return full
-            log.warning("full preconditioner not positive definite: using node blocks")
-        H = sum(2 * q.scale * q.coordinate_mean() for q in quads)
-        if opts.volume_local or opts.volume_global:
-            H = H + _volume_gauss_newton(ref, u, J0, gw, V0, opts.volume_local, opts.volume_global, live)
-        if live is not None:  # node blocks need every local DOF (their node-label layout)
-            L = ref.n_local
-            Hfull = H.new_zeros(H.shape[0], L, L)
-            Hfull[:, live[:, None], live[None, :]] = H
-            H = Hfull
-        return _node_block_preconditioner(ref, free, H)
-
-    def set_preconditioner(data: ElementQuadratic, u: Tensor, cache: dict[int, Tensor]) -> None:
-        """Preconditioners of every subject at ``u``; ``cache`` keeps each subject's dense quadratic Hessian
-        for the rest of the round (it depends on the round's projections only)."""
-        quads = []
-        for b in range(B):
-            qb = [ElementQuadratic(data.H[b], data.b[b], data.c[b], dofs=live), smooth]
-            if attach is not None:
-                qb.append(ElementQuadratic(attach.H[b], attach.b[b], attach.c[b], dofs=live))
-            quads.append(qb)
-        parts = [one_preconditioner(quads[b], u[b], Hq_dense=cache.get(b)) for b in range(B)]
-        for b, p_ in enumerate(parts):
-            if "Hq" in p_:
-                cache[b] = p_["Hq"]
-        if any("U" in p_ for p_ in parts) and not all("U" in p_ for p_ in parts):
-            # a subject fell back to node blocks: node blocks for all (one kind per batched solve)
-            parts = [p_ if "S" in p_ else one_preconditioner(quads[b], u[b], node=True) for b, p_ in enumerate(parts)]
-        pre.clear()
-        if "U" in parts[0]:
-            pre["U"] = torch.stack([p_["U"] for p_ in parts])
-            pre["Hq"] = torch.stack([p_["Hq"] for p_ in parts])
-        else:
-            pre.update(S=torch.stack([p_["S"] for p_ in parts]), slot=parts[0]["slot"], n_slots=parts[0]["n_slots"])
-
-    nf = len(free)
-
-    def params_of(y: Tensor, base: Tensor, with_step: bool = False):
-        """Parameters ``(B, P, 3)`` from preconditioned variables ``y`` ``(B, nf·3)`` around ``base`` (and,
-        with ``with_step``, the step of the free unknowns ``(B, nf, 3)``)."""
-        if "U" in pre:
-            step = torch.linalg.solve_triangular(pre["U"], y[..., None], upper=True).reshape(B, nf, 3)
-        else:
-            packed = torch.zeros(B, pre["n_slots"], 3, dtype=dtype, device=dev).index_copy(1, pre["slot"], y.reshape(B, nf, 3))
-            S = pre["S"]
-            step = (S @ packed.reshape(B, S.shape[1], -1, 3)).reshape(B, -1, 3).index_select(1, pre["slot"])
-        u = base.index_copy(1, free, base[:, free] + step)
-        return (u, step) if with_step else u
-
-    smooth_u = smooth.unshifted(ref)
-
-    def objective(u: Tensor, quad, with_min: bool = False):
-        """F (and, with ``with_min``, the smallest J/J₀ at the Gauss points, or None without volume terms).
-        ``quad`` is an :class:`ElementQuadratic` or the value of the quadratic terms, already evaluated."""
-        f = quad(ref, u) if isinstance(quad, ElementQuadratic) else quad
-        rmin = None
-        if opts.volume_global or opts.volume_local:
-            g, l, rmin = volume_terms(ref, u, J0, gw, V0, with_min=True, dofs=live)
-            f = f + opts.volume_global * g + opts.volume_local * l
-        return (f, rmin) if with_min else f
-
-    def terms(u: Tensor, data: ElementQuadratic) -> dict[str, Tensor]:
-        out = {"data": data(ref, u), "smoothing": smooth(ref, u)}
-        if opts.volume_global or opts.volume_local:
-            g, l = volume_terms(ref, u, J0, gw, V0, dofs=live)
-            out["volume_global"] = opts.volume_global * g
-            out["volume_local"] = opts.volume_local * l
-        if attach is not None:
-            out["attachment"] = attach(ref, u)
-        return {k: v.expand(B) for k, v in out.items()}
-
-    def measure(u: Tensor, start=None):
-        """Project the data onto the fitting faces (fixed for the next inner solve), weigh, summarise;
-        ``start``: the previous round's projection, which seeds the Newton solves (same result, fewer steps)."""
-        with torch.no_grad():
-            p = project_to_faces(ref.with_params(u), pts, faces=faces, resolution=opts.resolution, start=start)
-        wt = _weights(p, opts, base_w, nrm)
-        return p, wt, [projection_metrics(p.distance[b], wt[b]) for b in range(B)]
+    prob, u_start = _prepare(mesh, points, opts, weights, normals, attachments, initial, device, dtype)
+    B = prob.B
+    truth = [None] * B if truth is None else list(truth)
+    u0 = prob.u0
 
     def who(b: int) -> str:
         return f"subject {b}: " if B > 1 else ""
 
-    # A start equal to the reference (a run's first round) needs no second projection.
-    started = any(i is not None for i in initial) and not bool((u_start == u0).all())
-    if started and not measure_reference:
-        proj, w, m0 = measure(u_start)
-        mcur = m0
-    else:
-        proj, w, m0 = measure(u0.expand(B, *u0.shape))  # rms_initial is the reference's
-        mcur = m0
-        if started:
-            proj, w, mcur = measure(u_start)
+    # The points in use are decided on the reference (so a fit resumed round by round decides as an
+    # uninterrupted one); the reference's projection gives rms_initial too.
+    from .projection import project_to_faces
+
+    started = any(i is not None for i in (initial or [])) and not bool((u_start == u0).all())
+    with torch.no_grad():
+        p_ref = project_to_faces(prob.ref, prob.pts, faces=prob.faces, resolution=opts.resolution)
+    prob.selected, kept, excl = _select(p_ref, opts, prob.base_w, prob.normals)
+    prob.edge_counts = (kept, excl)
+    first = _Round(u0.expand(B, *u0.shape), p_ref, _weights(p_ref, opts, prob.selected), [])
+    first.metrics = [projection_metrics(p_ref.distance[b], first.w[b]) for b in range(B)]
+    state = _measure(prob, u_start, first) if started else first
+    m0 = first.metrics
     for b in range(B):
-        if mcur[b]["points_used"] == 0:
+        if state.metrics[b]["points_used"] == 0:
             raise MeshError(f"{who(b)}no data point is usable (all beyond the group's boundary, the cut-off or the "
                             "normal test)")
         log.info("%sinitial data RMS %.4g mm over %d points", who(b), m0[b]["rms"], m0[b]["points_used"])
-    m_start = list(mcur)
+    m_start = list(state.metrics)
     history: list[list[dict]] = [[] for _ in range(B)]
     results: list[FitResult | FitError | None] = [None] * B
-    active = torch.ones(B, dtype=torch.bool, device=dev)
-    f_initial: list[float | None] = [None] * B
-    prev_rms = [m["rms"] for m in mcur]
-    u_round = u_start.clone()
+    active = torch.ones(B, dtype=torch.bool, device=prob.ref.device)
+    stop = ["max_outer"] * B
+    with torch.no_grad():
+        f_initial = [max(float(sum(v[b] for v in _terms(prob, state).values())), 1e-300) for b in range(B)]
+    kinds = set()
+    data = _data_term(prob, state)
+    start_eval = None  # fun at the round's start, when the previous round's end test evaluated it
+    from .lbfgs import lbfgs
+
     for outer in range(opts.max_outer):
         t_it = time.perf_counter()
-        metric = _metric(proj, opts.sliding) if opts.sliding < 1 else None
-        data = _per_subject_mean(quadratic_from_points(ref, proj.elements, proj.xi, pts, w, metric=metric, dofs=live), w.sum(-1))
-        # All quadratic terms merged into one form for the inner solve (terms stay separate for reporting).
-        quad = data + smooth_u + attach if attach is not None else data + smooth_u
-        # One subject: evaluate without the batch dimension (the unbatched kernels are ~20 % faster).
-        quad1 = ElementQuadratic(quad.H[0], quad.b[0], quad.c[0], dofs=live) if B == 1 else quad
-        round_cache: dict[int, Tensor] = {}
-
-        def inner(base: Tensor, act: Tensor, max_iter: int) -> tuple[Tensor, object]:
-            """L-BFGS from ``base`` on variables preconditioned at ``base``; returns the parameters and info."""
-            set_preconditioner(data, base, round_cache)
-            dense = None
-            if "Hq" in pre:
-                # With the dense factor the quadratic terms are exactly f₀ + g₀ᵀδ + ½ δᵀ H δ in the step δ of
-                # the free unknowns: one matrix-vector product per evaluation instead of element blocks and
-                # their DOF map (the coupled blocks of a sliding data term are 3× wider in each direction).
-                with torch.enable_grad():
-                    ub = base.detach().clone().requires_grad_(True)
-                    f0 = quad(ref, ub)
-                    (g0,) = torch.autograd.grad(f0.sum(), ub)
-                dense = (f0.detach(), g0[:, free].reshape(B, -1), pre["Hq"])
-
-            def fun(y: Tensor) -> tuple[Tensor, ...]:
-                with torch.enable_grad():
-                    yy = y.detach().requires_grad_(True)
-                    u, step = params_of(yy, base, with_step=True)
-                    if dense is not None:
-                        d = step.reshape(B, -1)
-                        qv = dense[0] + (d * (dense[1] + 0.5 * (dense[2] @ d[..., None])[..., 0])).sum(-1)
-                    if B == 1:
-                        f, feas = objective(u[0], quad1 if dense is None else qv[0], with_min=True)
-                        f, feas = f[None], None if feas is None else feas[None]
-                    else:
-                        f, feas = objective(u, quad if dense is None else qv, with_min=True)
-                    (g,) = torch.autograd.grad(f.sum(), yy)
-                # The smallest det J / J₀ at the Gauss points lets the line search refuse steps into folds.
-                return (f.detach(), g) if feas is None else (f.detach(), g, feas)
-
-            y, inf = lbfgs(fun, torch.zeros(B, nf * 3, dtype=dtype, device=dev), max_iter=max_iter,
-                           history=opts.history_size, tol=opts.inner_tol, active=act, first_step=1.0)
-            with torch.no_grad():
-                return torch.where(act[:, None, None], params_of(y, base), base).detach(), inf
-
-        # The round's first iteration is the Gauss–Newton step of its model, preconditioned at the round's
-        # start. Where that does not already meet the tolerance, the preconditioner is rebuilt where the step
-        # ended (the volume term's Hessian moves with a large step) and L-BFGS goes on from there: the
-        # remaining steps are then nearly Newton steps (on the peer problem ~50 evaluations became ~5).
-        # Both depend only on the round's start and projections, so a run continued from a checkpoint
-        # (initial=) takes exactly the steps an uninterrupted one does (to the projections' rounding).
-        u_first, info = inner(u_round, active, 1)
-        evaluations = info.evaluations
+        pre = _Preconditioners(prob, state.u, _data_blocks(prob, state.proj, state.w), active)
+        kinds.add(pre.kind)
+        fun = _objective_fn(prob, data)
+        if start_eval is None:
+            start_eval = fun(prob.unknowns(state.u))
+        f_first = start_eval[0]
+        x, info = lbfgs(fun, prob.unknowns(state.u), max_iter=1, history=opts.history_size, tol=opts.inner_tol,
+                        active=active, first_step=1.0, precondition=pre.apply, start=start_eval)
+        # Where the Gauss–Newton step took the objective below half its start, the state moved far (the
+        # volume term's Hessian and the normals move with it): the factor is rebuilt where the step ended
+        # and L-BFGS goes on from there. Elsewhere the round's factor serves the whole round.
         more = active & ~info.converged & (info.iterations > 0)
-        u = u_first
+        f_round = start_eval[0] if start_eval is not None else f_first
+        far = info.f < 0.5 * f_round
+        if opts.max_inner > 1 and bool((more & ~far).any()):
+            near = more & ~far
+            x_b, info_b = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
+                                active=near, first_step=1.0, precondition=pre.apply, start=info.at_end())
+            x = torch.where(near[:, None], x_b, x)
+            info.evaluations += info_b.evaluations
+            info.iterations = info.iterations + info_b.iterations
+            info.converged = torch.where(near, info_b.converged, info.converged)
+        more = more & far
         if opts.max_inner > 1 and bool(more.any()):
-            u_more, info2 = inner(u_first, more, opts.max_inner - 1)
-            u = torch.where(more[:, None, None], u_more, u_first)
-            evaluations += info2.evaluations
+            u1 = prob.params(x).detach()
+            p1 = _expand(prob, data, data.proj) if isinstance(data, _SurfaceData) else state.proj
+            pre = _Preconditioners(prob, u1, _data_blocks(prob, p1, state.w), more)
+            x2, info2 = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
+                              active=more, first_step=1.0, precondition=pre.apply, start=info.at_end())
+            x = torch.where(more[:, None], x2, x)
+            info.evaluations += info2.evaluations
+            info.iterations = info.iterations + info2.iterations
+            info.converged = torch.where(more, info2.converged, info.converged)
         with torch.no_grad():
-            tv_all = terms(u, data)
-            if None in f_initial:
-                f0_all = terms(u_start, data)
-            u_round = torch.where(active[:, None, None], u, u_round).detach().clone()
-            proj, w, mcur = measure(u_round, start=proj)
-            V = ref.volume(params=u_round)
-            V = V.expand(B) if V.dim() == 0 else V
+            u_new = torch.where(active[:, None, None], prob.params(x), state.u).detach()
+        prev, state = state, _measure(prob, u_new, state)
+        # The next round's data term, and the predicted remaining decrease ½ gᵀ P g at the round's end with its
+        # projections and weights and this round's factor: what another round would still gain.
+        data = _data_term(prob, state)
+        start_eval = _objective_fn(prob, data)(x)
+        dec = 0.5 * (start_eval[1] * pre.apply(start_eval[1])).sum(-1)
+        with torch.no_grad():
+            tv_all = _terms(prob, state)
+            V = prob.ref.volume(params=u_new).reshape(B)
         for b in range(B):
             if not bool(active[b]):
                 continue
             tv = {k: float(v[b]) for k, v in tv_all.items()}
             total = sum(tv.values())
-            if f_initial[b] is None:
-                f_initial[b] = max(float(sum(v[b] for v in f0_all.values())), 1e-300)
             err = None
-            cur = ref.with_params(u_round[b])
-            if not all(math.isfinite(v) for v in tv.values()) or not bool(torch.isfinite(u_round[b]).all()):
+            cur = prob.ref.with_params(u_new[b])
+            rep = None
+            if not all(math.isfinite(v) for v in tv.values()) or not bool(torch.isfinite(u_new[b]).all()):
                 err = FitError(f"{who(b)}fit diverged at outer iteration {outer + 1}: non-finite objective or "
                                "parameters", history[b])
             elif total > opts.divergence_factor * f_initial[b]:
@@ -744,12 +894,24 @@ def fit_surfaces(
                         f"identifiers {rep.element_ids[:20].tolist()}; raise the volume weight or the smoothing",
                         history[b], rep.element_ids.tolist(), cur,
                     )
+            if err is None and state.metrics[b]["points_used"] == 0:
+                err = FitError(f"{who(b)}no data point is usable after outer iteration {outer + 1}", history[b])
             if err is not None:
                 results[b] = err
                 active[b] = False
                 log.error("%s", err)
                 continue
-            mb = mcur[b]
+            mb = state.metrics[b]
+            rms_prev = prev.metrics[b]["rms"]
+            rel_change = abs(rms_prev - mb["rms"]) / max(rms_prev, 1e-300)
+            predicted = float(dec[b]) / max(abs(float(start_eval[0][b])), 1e-300)
+            reason = None
+            if predicted <= opts.decrease_tol:
+                reason = "decrease"
+            elif opts.noise is not None and mb["rms"] <= opts.noise:
+                reason = "noise"
+            elif rel_change <= opts.tol:
+                reason = "rms_change"
             rec = {
                 "iteration": outer + 1,
                 **tv,
@@ -757,23 +919,33 @@ def fit_surfaces(
                 "rms": mb["rms"],
                 "max": mb["max"],
                 "points_used": mb["points_used"],
-                "volume_change_percent": 100 * (float(V[b]) - float(V0)) / float(V0),
+                "points_edge_kept": int(prob.edge_counts[0][b]),
+                "points_edge_excluded": int(prob.edge_counts[1][b]),
+                "volume_change_percent": 100 * (float(V[b]) - float(prob.V0)) / float(prob.V0),
                 "min_jacobian": float(rep.min_jacobian.min()),
-                "evaluations": evaluations,
+                "evaluations": info.evaluations + 1,
+                "inner_iterations": int(info.iterations[b]),
+                "inner_converged": bool(info.converged[b]),
+                "predicted_decrease": predicted,
+                "rms_change": rel_change,
+                "converged": reason is not None,
+                "stop_reason": reason,
+                "preconditioner": pre.kind,
                 "time_s": time.perf_counter() - t_it,
             }
             if truth[b] is not None:
                 rec["material_rms"] = float(truth[b](cur))
             history[b].append(rec)
             log.info(
-                "%souter %d: data RMS %.4g mm, max %.4g, volume %+.4f %%, %d evaluations",
+                "%sround %d: data RMS %.4g mm, max %.4g, volume %+.4f %%, %d evaluations%s",
                 who(b), rec["iteration"], rec["rms"], rec["max"], rec["volume_change_percent"], rec["evaluations"],
+                f", converged ({reason})" if reason else "",
             )
             if callback is not None:
                 callback(b, rec)
-            if abs(prev_rms[b] - mb["rms"]) <= opts.tol * max(prev_rms[b], 1e-12):
+            if reason is not None:
+                stop[b] = reason
                 active[b] = False
-            prev_rms[b] = mb["rms"]
         if not bool(active.any()):
             break
 
@@ -782,28 +954,35 @@ def fit_surfaces(
         if results[b] is not None:
             continue
         h = history[b]
+        mb = state.metrics[b]
         metrics = {
             "rms_initial": m0[b]["rms"],
             "max_initial": m0[b]["max"],
             "rms_start": m_start[b]["rms"],
-            "rms_final": mcur[b]["rms"],
-            "max_final": mcur[b]["max"],
-            "points_used": mcur[b]["points_used"],
-            "points": n_pts[b],
-            "volume_initial": float(V0),
-            "volume_final": h[-1]["volume_change_percent"] / 100 * float(V0) + float(V0),
+            "rms_final": mb["rms"],
+            "max_final": mb["max"],
+            "points_used": mb["points_used"],
+            "points": prob.n_pts[b],
+            "points_edge_kept": h[-1]["points_edge_kept"],
+            "points_edge_excluded": h[-1]["points_edge_excluded"],
+            "volume_initial": float(prob.V0),
+            "volume_final": h[-1]["volume_change_percent"] / 100 * float(prob.V0) + float(prob.V0),
             "volume_change_percent": h[-1]["volume_change_percent"],
             "abs_volume_change_percent": abs(h[-1]["volume_change_percent"]),
             "min_jacobian": h[-1]["min_jacobian"],
             "iterations": len(h),
+            "rounds": len(h),
+            "converged": stop[b] != "max_outer",
+            "stop_reason": stop[b],
             "evaluations": sum(r["evaluations"] for r in h),
+            "length_scale_mm": prob.length,
+            "preconditioner": ",".join(sorted(kinds)),
             "time_s": t_total,
         }
         if B > 1:
             metrics["batch_size"] = B
         if truth[b] is not None:
-            metrics["material_rms_initial"] = float(truth[b](ref))
+            metrics["material_rms_initial"] = float(truth[b](prob.ref))
             metrics["material_rms_final"] = h[-1]["material_rms"]
-        results[b] = FitResult(ref.with_params(u_round[b].clone()), metrics, h, opts)
+        results[b] = FitResult(prob.ref.with_params(state.u[b].clone()), metrics, h, opts)
     return results  # type: ignore[return-value]
-

@@ -1,7 +1,9 @@
 """A batched L-BFGS: B independent problems minimised side by side, each with its own line search.
 
-The fit's inner solve works in preconditioned variables whose Hessian is close to the identity, so the
-unit step is the natural trial step and a backtracking (Armijo) line search is enough. Stacking B subjects
+The fit's inner solve passes a preconditioner, an approximation ``P ≈ H⁻¹`` of the inverse Hessian (its
+Gauss–Newton factorization): it is the two-loop recursion's initial matrix, so the first direction is the
+Gauss–Newton step, the unit step is the natural trial step and a backtracking (Armijo) line search is
+enough. (This equals plain L-BFGS on the variables ``y = U x`` with ``UᵀU = P⁻¹``, without forming ``U``.) Stacking B subjects
 into one ``torch.optim.LBFGS`` would couple them: one step length for all, curvature pairs and the
 two-loop recursion's scalars taken over the concatenated vector (one subject's scale distorts another's
 direction), and a single stopping test (a finished subject keeps being moved while the slowest one
@@ -30,6 +32,13 @@ class LBFGSInfo:
     iterations: Tensor  # (B,) long
     converged: Tensor  # (B,) bool: stopped by the tolerance (not by max_iter or a failed line search)
     f: Tensor  # (B,)
+    decrement: Tensor | None = None  # (B,) predicted remaining decrease ½ gᵀ H g at the returned point
+    g: Tensor | None = None  # (B, n) gradient at the returned point
+    feas: Tensor | None = None  # (B,) feasibility measure there, when fun returns one
+
+    def at_end(self) -> tuple[Tensor, ...]:
+        """``fun`` at the returned point, as :func:`lbfgs`'s ``start`` takes it."""
+        return (self.f, self.g) if self.feas is None else (self.f, self.g, self.feas)
 
 
 def _call(fun, x: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -50,6 +59,8 @@ def lbfgs(
     active: Tensor | None = None,
     margin: float = 0.05,
     first_step: float | None = None,
+    precondition: Callable[[Tensor], Tensor] | None = None,
+    start: tuple[Tensor, ...] | None = None,
 ) -> tuple[Tensor, LBFGSInfo]:
     """Minimise B independent objectives ``fun(x) -> (f (B,), ∇f (B, n))`` from ``x0`` ``(B, n)``.
 
@@ -65,9 +76,14 @@ def lbfgs(
     margin``: a step may not jump from a sound state into a folded one. Near the boundary (``m ≤ margin``)
     crossing is allowed, so the search cannot stall against it.
 
-    A subject stops when the predicted remaining decrease ½‖g‖² (exact for an identity Hessian) or the last
-    decrease falls below ``tol · |f|``, when its line search fails (no Armijo decrease in
-    ``max_backtracks`` halvings: it is at the limit of precision), or after ``max_iter`` iterations.
+    ``precondition(q)`` ``(B, n) -> (B, n)``, when given, applies the initial inverse Hessian ``P``, scaled
+    by γ = sᵀy / yᵀPy of the newest curvature pair (without it ``P = I``). ``start``, when given, is
+    ``fun(x0)`` already evaluated by the caller (it is not evaluated again).
+
+    A subject stops when the predicted remaining decrease ½ gᵀ H g (H the current inverse-Hessian model:
+    exact for a quadratic whose Hessian is ``P⁻¹``) or the last decrease falls below ``tol · |f|``, when
+    its line search fails (no Armijo decrease in ``max_backtracks`` halvings: it is at the limit of
+    precision), or after ``max_iter`` iterations.
     Subjects with ``active`` False are held where they are. Non-finite trial values count as failed
     trials (the step is halved).
 
@@ -77,8 +93,12 @@ def lbfgs(
     B, n = x0.shape
     dev, dt = x0.device, x0.dtype
     x = x0.detach().clone()
-    f, g, feas = _call(fun, x)
-    evals = 1
+    if start is None:
+        f, g, feas = _call(fun, x)
+        evals = 1
+    else:
+        f, g, feas = start[0], start[1], (start[2] if len(start) > 2 else None)
+        evals = 0
     act = torch.ones(B, dtype=torch.bool, device=dev) if active is None else active.clone().to(dev)
     conv = torch.zeros(B, dtype=torch.bool, device=dev)
     its = torch.zeros(B, dtype=torch.long, device=dev)
@@ -89,13 +109,10 @@ def lbfgs(
     gamma = torch.ones(B, dtype=dt, device=dev)
     k = 0
 
-    def small(fv: Tensor, gv: Tensor) -> Tensor:
-        return 0.5 * (gv * gv).sum(-1) <= tol * fv.abs().clamp_min(torch.finfo(dt).tiny)
-
-    done = small(f, g) & act
-    conv |= done
-    act &= ~done
-    for _ in range(max_iter):
+    P = (lambda q: q) if precondition is None else precondition
+    tiny = torch.finfo(dt).tiny
+    dec = torch.zeros(B, dtype=dt, device=dev)
+    for _ in range(max_iter + 1):
         if not bool(act.any()):
             break
         # Two-loop recursion, per subject (slots without a valid pair have rho = 0 and drop out).
@@ -106,18 +123,26 @@ def lbfgs(
             a = rho[:, i] * torch.linalg.vecdot(S[:, i], q)
             q.addcmul_(a[:, None], Y[:, i], value=-1)
             alphas.append((i, a))
-        r = gamma[:, None] * q
+        r = gamma[:, None] * P(q)
         for i, a in reversed(alphas):
             bb = rho[:, i] * torch.linalg.vecdot(Y[:, i], r)
             r.addcmul_(S[:, i], (a - bb)[:, None])
         d = -r
         gd = (g * d).sum(-1)
-        bad = gd >= 0  # not a descent direction (should not happen): steepest descent, history dropped
+        bad = gd >= 0  # not a descent direction (should not happen): the preconditioned gradient, history dropped
         if bool(bad.any()):
-            d = torch.where(bad[:, None], -g, d)
-            gd = torch.where(bad, -(g * g).sum(-1), gd)
+            pg = P(g)
+            d = torch.where(bad[:, None], -pg, d)
+            gd = torch.where(bad, -(g * pg).sum(-1), gd)
             rho[bad] = 0
             gamma[bad] = 1
+        # The predicted remaining decrease ½ gᵀ H g of the model this direction comes from.
+        dec = torch.where(act, -0.5 * gd, dec)
+        done = act & (dec <= tol * f.abs().clamp_min(tiny))
+        conv |= done
+        act &= ~done
+        if not bool(act.any()) or _ == max_iter:
+            break
         d = d * act[:, None]
         # Trial step: 1 (the L-BFGS model is scaled by γ), except before any curvature pair is stored, where
         # the preconditioner may be far from the Hessian: first_step, or min(1, 1/‖g‖₁) as torch.optim.LBFGS
@@ -178,13 +203,14 @@ def lbfgs(
         S[:, i] = torch.where(upd[:, None], s, torch.zeros_like(s))
         Y[:, i] = torch.where(upd[:, None], yv, torch.zeros_like(yv))
         rho[:, i] = torch.where(upd, 1 / torch.where(upd, sy, torch.ones_like(sy)), torch.zeros_like(sy))
-        gamma = torch.where(upd, sy / torch.where(upd, yy, torch.ones_like(yy)), gamma)
+        yPy = yy if precondition is None else (yv * P(yv)).sum(-1)
+        gamma = torch.where(upd & (yPy > 0), sy / torch.where(upd & (yPy > 0), yPy, torch.ones_like(yPy)), gamma)
         k += 1
         decrease = f - f_new
         x, f, g = x_new, f_new, g_new
         if feas is not None:
             feas = torch.where(moved, feas_new, feas)
-        done = moved & (small(f, g) | (decrease <= 1e-3 * tol * f.abs()))
+        done = moved & (decrease <= 1e-3 * tol * f.abs())
         conv |= done
         act &= ~(done | stalled)
-    return x, LBFGSInfo(evals, its, conv, f)
+    return x, LBFGSInfo(evals, its, conv, f, dec, g, feas)

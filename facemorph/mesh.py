@@ -471,8 +471,9 @@ class HermiteMesh:
         return torch.linalg.solve(dX.transpose(-1, -2), dx.transpose(-1, -2)).transpose(-1, -2)
 
     # ------------------------------------------------------------------ integrals
-    def _gauss_first(self, order: int, dofs: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """First-derivative basis ``(G, d, L)`` (its ``dofs`` columns only, if given) and weights ``(G,)``."""
+    def gauss_first(self, order: int, dofs: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """First-derivative basis ``(G, d, L)`` at the ``order``-point Gauss points (its ``dofs`` columns only,
+        if given) and the weights ``(G,)``: built once per basis, order, dtype and device."""
         dB, w = _gauss_basis(self.basis, order, self.dtype, str(self.device))
         return (dB if dofs is None else dB.index_select(-1, dofs)), w
 
@@ -481,7 +482,7 @@ class HermiteMesh:
 
         For a surface mesh this is the element area.
         """
-        dB, w = self._gauss_first(order)  # (G, d, L), (G,)
+        dB, w = self.gauss_first(order)  # (G, d, L), (G,)
         return (_measure(gauss_dx_dxi(dB, self.element_dofs(params))) * w).sum(-1)
 
     def volume(self, order: int = 5, params: Tensor | None = None) -> Tensor:

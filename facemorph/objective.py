@@ -23,6 +23,7 @@ This module imports torch and numpy only.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -37,10 +38,13 @@ from .mesh import HermiteMesh, det3, gauss_dx_dxi
 __all__ = [
     "ElementQuadratic",
     "quadratic_from_points",
+    "gauss_newton_blocks",
     "data_term",
     "attachment_term",
     "smoothing_term",
     "volume_smoothing_term",
+    "through_thickness_term",
+    "length_scale",
     "volume_terms",
     "global_volume_penalty",
     "local_volume_penalty",
@@ -259,6 +263,60 @@ def quadratic_from_points(
     return ElementQuadratic(H.reshape(*batch, E, W, W), b.reshape(*batch, E, L, 3), c.reshape(batch), dofs=dofs)
 
 
+def gauss_newton_blocks(
+    mesh: HermiteMesh,
+    elements: Tensor,
+    xi: Tensor,
+    vectors: Tensor,
+    weights: Tensor,
+    dofs: Tensor | None = None,
+) -> Tensor:
+    """Coupled element blocks ``(..., E, 3L, 3L)`` of ``Σ_n w_n Σ_k (vₙₖ · x(e_n, ξ_n))²``: the Gauss–Newton
+    Hessian (halved) of residuals whose metric is ``G_n = Σ_k vₙₖ vₙₖᵀ`` (rows ``(l, c)`` as in
+    :class:`ElementQuadratic`).
+
+    ``vectors`` ``(..., N, K, 3)`` (zero vectors are skipped: a point with the normal projector has one, a
+    point beyond a free edge two, a corner three), ``weights`` ``(..., N)``. Only the rows that exist are
+    formed: per element one batched product of its rows, ``B ⊗ v``.
+    """
+    elements = torch.as_tensor(elements, device=mesh.device).long()
+    batch = elements.shape[:-1]
+    N = elements.shape[-1]
+    nb = int(np.prod(batch)) if len(batch) else 1
+    E, L = mesh.n_elements, (mesh.n_local if dofs is None else len(dofs))
+    dev, dt = mesh.device, mesh.dtype
+    V = vectors.reshape(nb, N, -1, 3).to(dt)
+    K = V.shape[2]
+    w = weights.reshape(nb, N).to(dt)
+    use = (V.abs().sum(-1) > 0) & (w > 0)[:, :, None]  # (nb, N, K)
+    bi, ni, ki = torch.nonzero(use, as_tuple=True)
+    H = torch.zeros(nb * E, 3 * L, 3 * L, dtype=dt, device=dev)
+    if len(bi) == 0:
+        return H.reshape(*batch, E, 3 * L, 3 * L)
+    eb = elements.reshape(nb, N)
+    xb = xi.reshape(nb, N, -1).to(dt)
+    # Each point's basis once; its rows are (B ⊗ v) √w.
+    pts = torch.nonzero(use.any(-1), as_tuple=True)
+    Bp = _basis(mesh, xb[pts], [(0,) * mesh.dim], dofs)[:, 0]  # (P, L)
+    slot = torch.full((nb, N), -1, dtype=torch.long, device=dev)
+    slot[pts] = torch.arange(len(pts[0]), device=dev)
+    Z = (Bp[slot[bi, ni]][:, :, None] * (V[bi, ni, ki] * w[bi, ni, None].sqrt())[:, None, :]).reshape(-1, 3 * L)
+    key = bi * E + eb[bi, ni]
+    order = torch.argsort(key, stable=True)
+    ks = key[order]
+    counts = torch.bincount(ks, minlength=nb * E)
+    used = torch.nonzero(counts).reshape(-1)
+    n_max = int(counts.max())
+    start = torch.cumsum(counts, 0) - counts
+    pos = torch.arange(len(ks), device=dev) - start[ks]
+    grp = torch.full((nb * E,), -1, dtype=torch.long, device=dev)
+    grp[used] = torch.arange(len(used), device=dev)
+    Zp = torch.zeros(len(used), n_max, 3 * L, dtype=dt, device=dev)
+    Zp[grp[ks], pos] = Z[order]
+    H[used] = Zp.transpose(1, 2) @ Zp
+    return H.reshape(*batch, E, 3 * L, 3 * L)
+
+
 def _basis(mesh: HermiteMesh, xi: Tensor, derivs, dofs: Tensor | None) -> Tensor:
     B = hermite.tensor_basis(mesh.basis, xi, derivs)
     return B if dofs is None else B.index_select(-1, dofs)
@@ -311,14 +369,21 @@ def smoothing_term(
     order: int = 4,
     reference: Tensor | None = None,
     dofs: Tensor | None = None,
+    length: float | None = None,
 ) -> ElementQuadratic:
     """F_S (paper eq. 2): Sobolev norm of the displacement Δx = x(u) − x(u₀) over fitting faces.
 
     ``(1/F) Σ_faces ∫ α₁‖Δx,u‖² + α₂‖Δx,v‖² + β₁₁‖Δx,uu‖² + β₁₂‖Δx,uv‖² (×2, both mixed orders) + β₂₂‖Δx,vv‖² dξ``
     in the face's two ξ directions (u, v), by an ``order``-point Gauss rule per direction (exact for the
-    quadratic integrand of a cubic face at order 4). ``faces`` are ``(F, 2)`` rows ``(element, face)``; for a
-    volume version pass every element's faces or use ξ₃ too (not implemented here). Returns a form shifted
-    by ``reference`` (default: the mesh's current parameters), over the local DOFs ``dofs`` (default all).
+    quadratic integrand of a cubic face at order 4). ``faces`` are ``(F, 2)`` rows ``(element, face)``.
+    Returns a form shifted by ``reference`` (default: the mesh's current parameters), over the local DOFs
+    ``dofs`` (default all). The weights are then in mm² (per unit ξ: the paper's and CMISS's convention, whose
+    strength grows with the element size).
+
+    With ``length`` (mm) the weights are dimensionless: the physical Sobolev norm of the displacement over
+    the surface, ``(1/A) ∫ α ℓ² ‖∇_s Δx‖² + β ℓ⁴ ‖∇²_s Δx‖² dA`` with ``ℓ = length``, approximated per face
+    by its reference metric (ξ-derivatives divided by the face's mean lengths ``h_u = ⟨‖X,u‖⟩``, ``h_v``;
+    each face weighted by its area). The same value then holds for any element size and any unit.
     """
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 2)
     if len(faces) == 0:
@@ -329,6 +394,12 @@ def smoothing_term(
     wts = torch.tensor([a1, a2, b11, 2 * b12, b22], dtype=mesh.dtype, device=mesh.device)
     E, L = mesh.n_elements, (mesh.n_local if dofs is None else len(dofs))
     H = torch.zeros(E, L, L, dtype=mesh.dtype, device=mesh.device)
+    if length is not None:
+        # Per face: the ξ-space Gram blocks of each derivative kind, weighted by the face's metric and area.
+        hu, hv, area = _face_metric(mesh, faces, pts, w)
+        ell = float(length)
+        scale = torch.stack([ell**2 / hu**2, ell**2 / hv**2, ell**4 / hu**4, ell**4 / (hu * hv) ** 2, ell**4 / hv**4], 1)
+        cw = scale * wts[None] * (area / area.sum())[:, None]  # (F, 5)
     for fnum in np.unique(faces[:, 1]):
         sel = np.nonzero(faces[:, 1] == fnum)[0]
         if mesh.dim == 2:
@@ -346,12 +417,61 @@ def smoothing_term(
         derivs = [mi(u=1), mi(v=1), mi(u=2), mi(u=1, v=1), mi(v=2)]
         # The integral is over ξ, so every face with this number has the same block: one face's rule.
         _, xi_f = mesh.face_points(faces[sel[:1]], pts)
-        Hf = _gram(mesh, xi_f, derivs, w[:, None] * wts[None] / len(faces), dofs)
         el = torch.as_tensor(faces[sel, 0], device=mesh.device)
-        H.index_add_(0, el, Hf.expand(len(sel), L, L))
+        if length is None:
+            Hf = _gram(mesh, xi_f, derivs, w[:, None] * wts[None] / len(faces), dofs)
+            H.index_add_(0, el, Hf.expand(len(sel), L, L))
+        else:
+            Gk = torch.stack([_gram(mesh, xi_f, [dk], w[:, None], dofs) for dk in derivs])  # (5, L, L)
+            H.index_add_(0, el, torch.einsum("fk,klm->flm", cw[torch.as_tensor(sel, device=mesh.device)], Gk))
     zero = torch.zeros(E, L, 3, dtype=mesh.dtype, device=mesh.device)
     return ElementQuadratic(H, zero, torch.zeros((), dtype=mesh.dtype, device=mesh.device), 1.0,
                             (mesh.params if reference is None else reference).detach(), dofs)
+
+
+def _face_metric(mesh: HermiteMesh, faces: np.ndarray, pts: Tensor, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Per face ``(F,)``: the mean lengths ``⟨‖X,u‖⟩``, ``⟨‖X,v‖⟩`` of its ξ-derivatives and its area (reference)."""
+    el, xi = mesh.face_points(faces, pts)
+    with torch.no_grad():
+        D = mesh.dx_dxi(el, xi).reshape(len(faces), len(pts), 3, mesh.dim)
+    if mesh.dim == 2:
+        du, dv = D[..., 0], D[..., 1]
+    else:
+        fixed = torch.as_tensor((faces[:, 1] - 1) // 2, device=mesh.device)
+        cols = torch.stack([torch.tensor([i for i in range(3) if i != d]) for d in range(3)]).to(mesh.device)[fixed]
+        du = D.gather(3, cols[:, None, None, :1].expand(-1, D.shape[1], 3, 1))[..., 0]
+        dv = D.gather(3, cols[:, None, None, 1:].expand(-1, D.shape[1], 3, 1))[..., 0]
+    hu = (du.norm(dim=-1) * w).sum(-1) / w.sum()
+    hv = (dv.norm(dim=-1) * w).sum(-1) / w.sum()
+    area = (torch.linalg.cross(du, dv, dim=-1).norm(dim=-1) * w).sum(-1)
+    tiny = torch.finfo(mesh.dtype).tiny
+    return hu.clamp_min(tiny), hv.clamp_min(tiny), area
+
+
+def _element_metric(mesh: HermiteMesh, order: int = 4) -> tuple[Tensor, Tensor]:
+    """Per element: the mean lengths ``⟨‖X,ξᵢ‖⟩`` ``(E, d)`` of its ξ-derivatives and its volume ``(E,)``."""
+    pts, w = hermite.gauss_rule(mesh.dim, order, mesh.dtype, mesh.device)
+    G = len(pts)
+    el = torch.arange(mesh.n_elements, device=mesh.device).repeat_interleave(G)
+    with torch.no_grad():
+        D = mesh.dx_dxi(el, pts.repeat(mesh.n_elements, 1)).reshape(mesh.n_elements, G, 3, mesh.dim)
+    h = (D.norm(dim=-2) * w[None, :, None]).sum(1) / w.sum()
+    vol = (det3(D).abs() * w).sum(-1) if mesh.dim == 3 else (torch.linalg.cross(D[..., 0], D[..., 1], dim=-1).norm(dim=-1) * w).sum(-1)
+    return h.clamp_min(torch.finfo(mesh.dtype).tiny), vol
+
+
+def length_scale(mesh: HermiteMesh, faces: np.ndarray) -> float:
+    """The fit's length scale (mm): the reference volume over the area of the fitted faces, i.e. the mean
+    thickness of the tissue under them (a volume mesh), or the square root of their area (a surface mesh).
+    Relative weights (smoothing, volume) are multiplied by its square, so one value serves any unit and size."""
+    pts, w = hermite.gauss_rule(2, 4, mesh.dtype, mesh.device)
+    _, _, area = _face_metric(mesh, np.asarray(faces, dtype=np.int64).reshape(-1, 2), pts, w)
+    A = float(area.sum())
+    if mesh.dim != 3:
+        return math.sqrt(A)
+    with torch.no_grad():
+        V = float(mesh.volume())
+    return V / A
 
 
 def _gram(mesh: HermiteMesh, xi: Tensor, derivs: Sequence[Sequence[int]], w: Tensor, dofs: Tensor | None) -> Tensor:
@@ -363,41 +483,83 @@ def _gram(mesh: HermiteMesh, xi: Tensor, derivs: Sequence[Sequence[int]], w: Ten
 
 def volume_smoothing_term(
     mesh: HermiteMesh,
-    alpha: float = 1.0,
+    alpha: float | Sequence[float] = 1.0,
     beta: float = 1.0,
     order: int = 4,
     reference: Tensor | None = None,
     dofs: Tensor | None = None,
+    length: float | None = None,
 ) -> ElementQuadratic:
     """F_S over the volume: ``(1/E) Σ_e ∫ α Σ_i ‖Δx,i‖² + β Σ_ij ‖Δx,ij‖² dξ`` (all ξ directions, mixed second
     derivatives counted twice as in the full Hessian norm). Regularises parts of the mesh that no data
-    reaches (the interior, a deep surface with few attachments)."""
+    reaches (the interior, a deep surface with few attachments). ``alpha`` may be one weight per ξ
+    direction (e.g. only the through-thickness one: :func:`through_thickness_term`).
+
+    With ``length`` (mm) the weights are dimensionless, as in :func:`smoothing_term`: the physical norm
+    ``(1/V) ∫ Σ_i α_i ℓ² ‖∂Δx/∂s_i‖² + β ℓ⁴ Σ_ij ‖∂²Δx/∂s_i∂s_j‖² dV`` with ``s_i`` arc length along ξ_i
+    (each element's ξ-derivatives divided by its mean lengths ``⟨‖X,ξᵢ‖⟩``, elements weighted by volume)."""
     pts, w = hermite.gauss_rule(mesh.dim, order, mesh.dtype, mesh.device)
     d = mesh.dim
-    derivs, wts = [], []
+    alphas = [float(alpha)] * d if np.ndim(alpha) == 0 else [float(a) for a in alpha]
+    if len(alphas) != d:
+        raise MeshError(f"alpha must be one weight or {d} (one per ξ direction), got {len(alphas)}")
+    derivs, wts, dirs = [], [], []
     for i in range(d):
-        a = [0] * d
-        a[i] = 1
-        derivs.append(tuple(a))
-        wts.append(alpha)
+        if alphas[i]:
+            a = [0] * d
+            a[i] = 1
+            derivs.append(tuple(a))
+            wts.append(alphas[i])
+            dirs.append((i,))
     for i in range(d):
         for j in range(i, d):
-            a = [0] * d
-            a[i] += 1
-            a[j] += 1
-            derivs.append(tuple(a))
-            wts.append(beta * (1 if i == j else 2))
+            if beta:
+                a = [0] * d
+                a[i] += 1
+                a[j] += 1
+                derivs.append(tuple(a))
+                wts.append(beta * (1 if i == j else 2))
+                dirs.append((i, j))
     E, L = mesh.n_elements, (mesh.n_local if dofs is None else len(dofs))
-    # A ξ-space integral: every element has the same block (its DOF map carries the element's geometry).
-    ww = w[:, None] * torch.tensor(wts, dtype=mesh.dtype, device=mesh.device)[None] / E
-    H = _gram(mesh, pts, derivs, ww, dofs).expand(E, L, L).contiguous()
+    if not derivs:
+        H = torch.zeros(E, L, L, dtype=mesh.dtype, device=mesh.device)
+    elif length is None:
+        # A ξ-space integral: every element has the same block (its DOF map carries the element's geometry).
+        ww = w[:, None] * torch.tensor(wts, dtype=mesh.dtype, device=mesh.device)[None] / E
+        H = _gram(mesh, pts, derivs, ww, dofs).expand(E, L, L).contiguous()
+    else:
+        h, vol = _element_metric(mesh, order)  # (E, d), (E,)
+        ell = float(length)
+        cw = torch.stack([wk * ell ** (2 * len(dk)) / torch.prod(h[:, list(dk)], -1) ** 2 for wk, dk in zip(wts, dirs)], 1)
+        cw = cw * (vol / vol.sum())[:, None]  # (E, M)
+        Gk = torch.stack([_gram(mesh, pts, [dk], w[:, None], dofs) for dk in derivs])  # (M, L, L)
+        H = torch.einsum("ek,klm->elm", cw, Gk)
     zero = torch.zeros(E, L, 3, dtype=mesh.dtype, device=mesh.device)
     return ElementQuadratic(H, zero, torch.zeros((), dtype=mesh.dtype, device=mesh.device), 1.0,
                             (mesh.params if reference is None else reference).detach(), dofs)
 
 
+def through_thickness_term(
+    mesh: HermiteMesh,
+    weight: float,
+    direction: int,
+    length: float | None = None,
+    order: int = 4,
+    reference: Tensor | None = None,
+    dofs: Tensor | None = None,
+) -> ElementQuadratic:
+    """The through-thickness prior: ``weight · (1/V) ∫ ‖ℓ ∂Δx/∂s‖² dV`` along the ξ direction ``direction``
+    (0-based; the one across the wall, normal to the fitted faces), over the volume. It says that the
+    tissue under a point of the skin moves with it; skin data fix the skin's normal motion, and this and the
+    volume term carry it through the wall. ``length`` as in :func:`volume_smoothing_term` (``None``: ξ-space,
+    weight in mm² per unit ξ)."""
+    alphas = [0.0] * mesh.dim
+    alphas[int(direction)] = float(weight)
+    return volume_smoothing_term(mesh, alphas, 0.0, order, reference, dofs, length)
+
+
 def _gauss_jacobians(mesh: HermiteMesh, u: Tensor, order: int, dofs: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    dB, w = mesh._gauss_first(order, dofs)  # (G, 3, L), (G,)
+    dB, w = mesh.gauss_first(order, dofs)  # (G, 3, L), (G,)
     return det3(gauss_dx_dxi(dB, mesh.element_dofs(u, dofs))), w  # (..., E, G)
 
 

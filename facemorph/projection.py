@@ -31,7 +31,8 @@ from . import hermite
 from .errors import MeshError, OutsideHostError
 from .mesh import HermiteMesh
 
-__all__ = ["Projection", "Embedding", "project_to_faces", "embed_points", "hermite_coefficients"]
+__all__ = ["Projection", "Embedding", "project_to_faces", "reproject", "SurfaceTracker", "embed_points",
+           "hermite_coefficients"]
 
 log = logging.getLogger(__name__)
 
@@ -365,6 +366,21 @@ def _face_topology(mesh: HermiteMesh, faces: np.ndarray) -> _FaceTopology:
     )
 
 
+_TOPOLOGY_CACHE: dict[tuple, _FaceTopology] = {}
+
+
+def _cached_topology(mesh: HermiteMesh, faces: np.ndarray) -> _FaceTopology:
+    """:func:`_face_topology`, kept for the last few (element nodes, faces, device): a fit re-projects onto
+    one face group many times."""
+    key = (mesh.element_nodes.shape, mesh.element_nodes.tobytes(), faces.tobytes(), mesh.n_nodes, str(mesh.device))
+    topo = _TOPOLOGY_CACHE.get(key)
+    if topo is None:
+        if len(_TOPOLOGY_CACHE) >= 8:
+            _TOPOLOGY_CACHE.pop(next(iter(_TOPOLOGY_CACHE)))
+        topo = _TOPOLOGY_CACHE[key] = _face_topology(mesh, faces)
+    return topo
+
+
 def _touch(uv: Tensor, eps: float) -> Tensor:
     """``(m, 4)`` bool: uv on the edge u=0, u=1, v=0, v=1."""
     return torch.stack([uv[:, 0] <= eps, uv[:, 0] >= 1 - eps, uv[:, 1] <= eps, uv[:, 1] >= 1 - eps], 1)
@@ -380,7 +396,24 @@ class _FaceSet(NamedTuple):
     topo: _FaceTopology
 
 
-def _prepare_faces(mesh: HermiteMesh, group, faces, resolution: int) -> _FaceSet:
+def _face_grid(Q: Tensor, S: int, F: int, resolution: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The seed tessellation of face blocks ``Q`` ``(S·F, 12, 4)``: grid uv ``(R, 2)``, vertices ``(S, F·R, 3)``
+    and each face's reach (every point of a face is within it of one of its grid vertices)."""
+    r = int(resolution)
+    t = torch.linspace(0, 1, r + 1, dtype=Q.dtype, device=Q.device)
+    gv, gu = torch.meshgrid(t, t, indexing="ij")
+    grid_uv = torch.stack([gu.reshape(-1), gv.reshape(-1)], -1)  # (R, 2), u fastest
+    R = len(grid_uv)
+    grid = _eval_face(Q.repeat_interleave(R, 0), grid_uv.repeat(S * F, 1), 0)[:, 0, 0].reshape(S, F * R, 3)
+    # Half the longest cell diagonal bounds the distance from any point of a flat cell to its nearest
+    # corner; 0.6 leaves room for curved and skewed cells.
+    g = grid.reshape(S * F, r + 1, r + 1, 3)
+    diag = torch.maximum((g[:, 1:, 1:] - g[:, :-1, :-1]).norm(dim=-1), (g[:, 1:, :-1] - g[:, :-1, 1:]).norm(dim=-1))
+    return grid_uv, grid, 0.6 * diag.reshape(S * F, -1).amax(-1)
+
+
+def _prepare_faces(mesh: HermiteMesh, group, faces, resolution: int, grid: bool = True) -> _FaceSet:
+    """The face blocks (and, with ``grid``, the seed tessellation) of a face group of every subject."""
     if faces is None:
         faces = mesh.faces_of(group)
     faces = np.unique(np.asarray(faces, dtype=np.int64).reshape(-1, 2), axis=0)
@@ -398,18 +431,9 @@ def _prepare_faces(mesh: HermiteMesh, group, faces, resolution: int) -> _FaceSet
     C = hermite_coefficients(mesh, _mesh_subjects(mesh))  # (S, E, 4, 4[, 4], 3)
     Qs = _face_coefficients(C, faces, mesh.dim)  # (S, F, 4, 4, 3)
     S, F = Qs.shape[:2]
-    t = torch.linspace(0, 1, r + 1, dtype=mesh.dtype, device=mesh.device)
-    gv, gu = torch.meshgrid(t, t, indexing="ij")
-    grid_uv = torch.stack([gu.reshape(-1), gv.reshape(-1)], -1)  # (R, 2), u fastest
-    R = len(grid_uv)
     Q = _face_blocks(Qs.reshape(S * F, 4, 4, 3))
-    grid = _eval_face(Q.repeat_interleave(R, 0), grid_uv.repeat(S * F, 1), 0)[:, 0, 0].reshape(S, F * R, 3)
-    # Half the longest cell diagonal bounds the distance from any point of a flat cell to its nearest
-    # corner; 0.6 leaves room for curved and skewed cells.
-    g = grid.reshape(S * F, r + 1, r + 1, 3)
-    diag = torch.maximum((g[:, 1:, 1:] - g[:, :-1, :-1]).norm(dim=-1), (g[:, 1:, :-1] - g[:, :-1, 1:]).norm(dim=-1))
-    reach = 0.6 * diag.reshape(S * F, -1).amax(-1)
-    return _FaceSet(faces, Q, grid, grid_uv, reach, _face_topology(mesh, faces))
+    grid_uv, grid_v, reach = _face_grid(Q, S, F, r) if grid else (None, None, None)
+    return _FaceSet(faces, Q, grid_v, grid_uv, reach, _cached_topology(mesh, faces))
 
 
 def _project_flat(fs: _FaceSet, p: Tensor, sub: Tensor, n_seeds: int, seed: str, max_iter: int, tol: float,
@@ -474,11 +498,23 @@ def _project_flat(fs: _FaceSet, p: Tensor, sub: Tensor, n_seeds: int, seed: str,
         k = min(4 * k, V, max_seeds)
         nn, dv = _nearest(fs.grid, p[act], sub[act], k, seed)
     # 2. Edges (points still unsettled after max_seeds): a minimum on a face edge may continue on a
-    #    neighbouring face. Try every group face that shares a corner node of the touched edge(s) (across
-    #    the edge, or diagonally at a corner), from its own nearest tessellation vertex; keep strict
-    #    improvements and repeat for the points that moved.
+    #    neighbouring face.
+    _edge_walk(fs, p, sub, row, uv, d2, act, max_iter, tol, max_rounds)
+    return row, uv, d2
+
+
+def _edge_walk(fs: _FaceSet, p: Tensor, sub: Tensor, row: Tensor, uv: Tensor, d2: Tensor, todo: Tensor,
+               max_iter: int, tol: float, max_rounds: int = 4) -> None:
+    """Continue minima that land on a face edge onto the neighbouring faces (in place on ``row``, ``uv``,
+    ``d2``) for the points ``todo``: every group face that shares a corner node of the touched edge(s)
+    (across the edge, or diagonally at a corner) is solved from its own nearest tessellation vertex; strict
+    improvements are kept and the points that moved are tried again, ``max_rounds`` times at most."""
+    F = len(fs.faces)
+    R = len(fs.grid_uv)
+    dev = p.device
+    scale = p.abs().max() if len(p) else p.new_tensor(1.0)
+    tiny = (100 * torch.finfo(p.dtype).eps * (1 + scale)) ** 2
     eps_edge = 10 * tol
-    todo = act
     for _ in range(max_rounds):
         if todo.numel() == 0:
             break
@@ -523,7 +559,6 @@ def _project_flat(fs: _FaceSet, p: Tensor, sub: Tensor, n_seeds: int, seed: str,
         uv[upd] = Um[better, bk[better]]
         d2[upd] = dbest[better]
         todo = upd
-    return row, uv, d2
 
 
 def _finish_projection(fs: _FaceSet, p: Tensor, sub: Tensor, row: Tensor, uv: Tensor, tol: float, dim: int):
@@ -627,16 +662,7 @@ def project_to_faces(
     fs = _prepare_faces(mesh, group, faces, resolution)
     batch, p, sub, N = _flatten_batch(mesh, points)
     tol = _default_tol(mesh.dtype) if tol is None else float(tol)
-    first = None
-    if start is not None:
-        se, sf_ = start.elements.reshape(-1).to(p.device), start.faces.reshape(-1).to(p.device)
-        if len(se) != len(p):
-            raise MeshError(f"start has {len(se)} points, expected {len(p)}")
-        # (element, face) → row of the sorted face table; −1 where the start's face is not in this group.
-        keys = torch.as_tensor(fs.faces[:, 0] * 8 + fs.faces[:, 1], device=p.device)
-        want = se * 8 + sf_
-        pos = torch.searchsorted(keys, want).clamp(max=len(keys) - 1)
-        first = (torch.where(keys[pos] == want, pos, torch.full_like(pos, -1)), start.uv.reshape(-1, 2))
+    first = None if start is None else (_rows_of(fs, start, len(p), p.device), start.uv.reshape(-1, 2))
     row, uv, _ = _project_flat(fs, p, sub, max(1, int(n_seeds)), seed, max_iter, tol, max(1, int(max_seeds)),
                                start=first)
     el, fn, xi, x, dist, nrm, onb, tan = _finish_projection(fs, p, sub, row, uv, tol, mesh.dim)
@@ -645,6 +671,173 @@ def project_to_faces(
         el.reshape(sh), fn.reshape(sh), xi.reshape(*sh, mesh.dim), uv.reshape(*sh, 2), x.reshape(*sh, 3),
         dist.reshape(sh), nrm.reshape(*sh, 3), onb.reshape(sh), tan.reshape(*sh, 3),
     )
+
+
+def _rows_of(fs: _FaceSet, proj: Projection, M: int, device, what: str = "start") -> Tensor:
+    """Face-table rows ``(M,)`` of an earlier projection's (element, face); −1 where not in this face set."""
+    se, sf_ = proj.elements.reshape(-1).to(device), proj.faces.reshape(-1).to(device)
+    if len(se) != M:
+        raise MeshError(f"{what} has {len(se)} points, expected {M}")
+    keys = torch.as_tensor(fs.faces[:, 0] * 8 + fs.faces[:, 1], device=device)
+    want = se * 8 + sf_
+    pos = torch.searchsorted(keys, want).clamp(max=len(keys) - 1)
+    return torch.where(keys[pos] == want, pos, torch.full_like(pos, -1))
+
+
+@torch.no_grad()
+def reproject(
+    mesh: HermiteMesh,
+    points: Tensor,
+    previous: Projection,
+    group: str | None = None,
+    faces: np.ndarray | None = None,
+    max_iter: int = 50,
+    tol: float = 1e-13,
+    resolution: int = 4,
+) -> Projection:
+    """Closest points near an earlier projection of the same points, for a surface that moved a little (the
+    fit's inner solve re-projects at every evaluation with it).
+
+    Each point's Newton solve starts on its previous face at its previous ξ; a minimum that lands on an
+    edge shared with other faces of the group is continued onto them (as in :func:`project_to_faces`). There
+    is no global search: it is exact as long as no point's closest face moves farther than a neighbour of
+    its previous one, which :func:`project_to_faces` (with ``start=``) re-establishes between rounds.
+    Arguments and result are as for :func:`project_to_faces` (``resolution``: the tessellation that seeds
+    the neighbouring faces' solves). The defaults suit a surface that moved by a fraction of an element
+    since ``previous``: Newton converges quadratically from there, so ``max_iter = 4`` iterations leave a
+    ξ error far below the ``tol`` whose square the distance sees.
+
+    Raises:
+        MeshError: bad shapes, or ``previous`` of other points or of faces outside the group.
+    """
+    fs = _prepare_faces(mesh, group, faces, resolution)
+    batch, p, sub, N = _flatten_batch(mesh, points)
+    tol = max(float(tol), _default_tol(mesh.dtype))
+    row = _rows_of(fs, previous, len(p), p.device, "previous")
+    if bool((row < 0).any()):
+        raise MeshError("reproject: the earlier projection lies on faces outside this face group")
+    F = len(fs.faces)
+    uv, d2 = _face_newton(fs.Q[sub * F + row], p, previous.uv.reshape(-1, 2).to(p).clamp(0, 1), max_iter, tol)
+    _edge_walk(fs, p, sub, row, uv, d2, torch.arange(len(p), device=p.device), max_iter, tol)
+    el, fn, xi, x, dist, nrm, onb, tan = _finish_projection(fs, p, sub, row, uv, tol, mesh.dim)
+    sh = (*batch, N)
+    return Projection(
+        el.reshape(sh), fn.reshape(sh), xi.reshape(*sh, mesh.dim), uv.reshape(*sh, 2), x.reshape(*sh, 3),
+        dist.reshape(sh), nrm.reshape(*sh, 3), onb.reshape(sh), tan.reshape(*sh, 3),
+    )
+
+
+def _newton_lean(Q: Tensor, p: Tensor, uv: Tensor, iters: int) -> tuple[Tensor, Tensor, Tensor]:
+    """``iters`` safeguarded Newton steps of ½‖x(u, v) − p‖² over [0, 1]² from ``uv`` (no convergence loop):
+    for a start close to the minimum (a surface that moved a little) that is already converged to rounding.
+    A step that does not lower the distance is not taken. Returns uv, the squared distance and the size of
+    the last step taken (max-norm in uv; a large one says the row has not converged)."""
+    last = torch.zeros_like(uv[:, 0])
+    D = _eval_face(Q, uv, 2)
+    r = D[:, 0, 0] - p
+    f0 = (r * r).sum(-1)
+    for _ in range(iters):
+        xu, xv = D[:, 1, 0], D[:, 0, 1]
+        g = torch.stack([(r * xu).sum(-1), (r * xv).sum(-1)], -1)
+        ga, gb, gc = (xu * xu).sum(-1), (xu * xv).sum(-1), (xv * xv).sum(-1)
+        fix = ((uv <= 0) & (g > 0)) | ((uv >= 1) & (g < 0))
+        step, pd = _solve2(ga + (r * D[:, 2, 0]).sum(-1), gb + (r * D[:, 1, 1]).sum(-1), gc + (r * D[:, 0, 2]).sum(-1),
+                           g, fix)
+        if not bool(pd.all()):
+            lam = 1e-10 * (ga + gc) + torch.finfo(ga.dtype).tiny
+            s_gn, _ = _solve2(ga + lam, gb, gc + lam, g, fix)
+            step = torch.where(pd[:, None], step, s_gn)
+        new = (uv + step).clamp(0, 1)
+        Dn = _eval_face(Q, new, 2)
+        rn = Dn[:, 0, 0] - p
+        fn = (rn * rn).sum(-1)
+        ok = fn <= f0
+        last = torch.where(ok, (new - uv).abs().amax(-1), torch.full_like(last, float("inf")))
+        uv = torch.where(ok[:, None], new, uv)
+        D = torch.where(ok[:, None, None, None], Dn, D)
+        r = torch.where(ok[:, None], rn, r)
+        f0 = torch.where(ok, fn, f0)
+    return uv, f0, last
+
+
+class SurfaceTracker:
+    """Closest points of fixed data points on a face group whose surface moves a little at a time: a fit's
+    inner solve, which re-projects at every evaluation of its point-to-surface data term.
+
+    Starts from an exact projection (``previous``, :func:`project_to_faces`); :meth:`update` takes each
+    point's closest point from its last one by two safeguarded Newton steps on its face and continues the
+    minima that land on an edge shared with other faces onto them (as :func:`project_to_faces` does). No
+    global search: exact while no point's closest face moves farther than a neighbour of its last one.
+    :meth:`data_term` is the points' weighted squared distance as a differentiable function of the
+    parameters, evaluated through each face's bicubic coefficients (16 basis functions a point, summed
+    into one 16 × 16 block per face: its cost does not grow with the points).
+    """
+
+    def __init__(self, mesh: HermiteMesh, points: Tensor, previous: Projection, faces: np.ndarray,
+                 resolution: int = 4, newton: int = 2) -> None:
+        self.mesh = mesh
+        self.faces = np.unique(np.asarray(faces, dtype=np.int64).reshape(-1, 2), axis=0)
+        self.batch, self.p, self.sub, self.N = _flatten_batch(mesh, points)
+        fs = _prepare_faces(mesh, None, self.faces, resolution)
+        self.row = _rows_of(fs, previous, len(self.p), self.p.device, "previous")
+        if bool((self.row < 0).any()):
+            raise MeshError("the earlier projection lies on faces outside this face group")
+        self.uv = previous.uv.reshape(-1, 2).to(self.p).clamp(0, 1)
+        self.fs = fs
+        self.resolution, self.newton = resolution, newton
+        self.tol = _default_tol(mesh.dtype)
+
+    def update(self, params: Tensor) -> None:
+        """New closest points for the parameters ``params`` ``(..., P, 3)`` (no graph)."""
+        with torch.no_grad():
+            mesh = self.mesh.with_params(params.detach())
+            fs = _prepare_faces(mesh, None, self.faces, self.resolution, grid=False)
+            F = len(fs.faces)
+            Q = fs.Q[self.sub * F + self.row]
+            uv, d2, last = _newton_lean(Q, self.p, self.uv, self.newton)
+            # Rows whose last step was not tiny (the surface moved far since their last closest point, e.g.
+            # after a rejected line-search trial) are solved to convergence.
+            slow = torch.nonzero(last > 1e-7).reshape(-1)
+            if slow.numel():
+                uv[slow], d2[slow] = _face_newton(Q[slow], self.p[slow], uv[slow], 50, self.tol)
+            touch = torch.nonzero(_touch(uv, 10 * self.tol).any(1)).reshape(-1)
+            if touch.numel():  # minima on an edge continue on the faces beyond it (seeded by a tessellation)
+                S = int(fs.Q.shape[0] // F)
+                fs = fs._replace(**dict(zip(("grid_uv", "grid", "reach"), _face_grid(fs.Q, S, F, self.resolution))))
+                _edge_walk(fs, self.p, self.sub, self.row, uv, d2, touch, 50, self.tol)
+            self.fs, self.uv = fs, uv
+
+    def projection(self) -> Projection:
+        """The current closest points as a :class:`Projection`."""
+        with torch.no_grad():
+            el, fn, xi, x, dist, nrm, onb, tan = _finish_projection(self.fs, self.p, self.sub, self.row, self.uv,
+                                                                    self.tol, self.mesh.dim)
+        sh = (*self.batch, self.N)
+        return Projection(
+            el.reshape(sh), fn.reshape(sh), xi.reshape(*sh, self.mesh.dim), self.uv.reshape(*sh, 2), x.reshape(*sh, 3),
+            dist.reshape(sh), nrm.reshape(*sh, 3), onb.reshape(sh), tan.reshape(*sh, 3),
+        )
+
+    def data_term(self, params: Tensor, weights: Tensor) -> Tensor:
+        """``Σ_n w_n ‖x(e_n, ξ_n; u) − p_n‖²`` ``(B,)`` at the current closest points, differentiable in
+        ``params`` ``(B, P, 3)`` (``weights`` ``(B, N)``). At closest points its gradient at fixed ξ is the
+        gradient of the squared distances themselves."""
+        B = params.shape[0]
+        F = len(self.faces)
+        C = hermite_coefficients(self.mesh, params)  # (B, E, 4, 4, 4, 3)
+        Q = _face_coefficients(C, self.faces, self.mesh.dim).reshape(B * F, 16, 3)  # [a_u * 4 + a_v]
+        with torch.no_grad():
+            w = weights.reshape(-1).to(self.p)
+            pu = _h4_orders(self.uv[:, 0], 1)[:, 0]  # (M, 4)
+            pv = _h4_orders(self.uv[:, 1], 1)[:, 0]
+            phi = (pu[:, :, None] * pv[:, None, :]).reshape(-1, 16)
+            key = self.sub * F + self.row
+            wphi = phi * w[:, None]
+            M = phi.new_zeros(B * F, 16, 16).index_add_(0, key, wphi[:, :, None] * phi[:, None, :])
+            R = phi.new_zeros(B * F, 16, 3).index_add_(0, key, wphi[:, :, None] * self.p[:, None, :])
+            c = (w * (self.p * self.p).sum(-1)).reshape(B, -1).sum(-1)
+        quad = (Q * (M @ Q - 2 * R)).sum((-1, -2)).reshape(B, F).sum(-1)
+        return quad + c
 
 
 # ---------------------------------------------------------------------------------------------- embedding

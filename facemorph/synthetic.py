@@ -14,14 +14,14 @@ imports torch and numpy only.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
 
 from .mesh import HermiteMesh
 
-__all__ = ["shear_y", "shear_z", "compose", "sag_map", "cheek_map", "SyntheticCase", "make_case", "sample_surface"]
+__all__ = ["shear_y", "shear_z", "compose", "sag_map", "cheek_map", "twist_map", "radial_bulge_map", "twist_bulge_map", "SyntheticCase", "make_case", "sample_surface"]
 
 Map = Callable[[Tensor], Tensor]
 
@@ -137,3 +137,53 @@ def make_case(
     me = torch.randint(0, mesh.n_elements, (n_material,), generator=g)
     mxi = torch.rand(n_material, 3, dtype=mesh.dtype, generator=g)
     return SyntheticCase(name, mesh, phi, pts, (ae, axi, targets), (me, mxi), noise)
+
+
+def twist_map(rate: Callable[[Tensor], Tensor], axis: int = 0, center: Sequence[float] = (0.0, 0.0, 0.0)) -> Map:
+    """A twist about the coordinate axis ``axis`` through ``center``: every slice ``x_axis = const`` turns rigidly
+    in its own plane by the angle ``rate(x_axis)`` (radians). det ∇φ = 1 (each slice is rotated, and the slices
+    do not move along the axis)."""
+    a, b = [i for i in range(3) if i != axis]
+    c = torch.as_tensor(center, dtype=torch.float64)
+
+    def phi(p: Tensor) -> Tensor:
+        q = p - c.to(p)
+        t = rate(q[..., axis])
+        ct, st = torch.cos(t), torch.sin(t)
+        out = q.clone()
+        out[..., a] = ct * q[..., a] - st * q[..., b]
+        out[..., b] = st * q[..., a] + ct * q[..., b]
+        return out + c.to(p)
+
+    return phi
+
+
+def radial_bulge_map(amplitude: float, direction: Sequence[float], sigma: float, radius: float,
+                     center: Sequence[float] = (0.0, 0.0, 0.0)) -> Map:
+    """A radial bulge about ``center``: ``r′³ = r³ + 3 R² b(d)`` along every ray ``d``, with ``b`` a Gaussian
+    bump of ``amplitude`` mm (at radius ``R``: ``r′ ≈ R + b``) and width ``sigma`` mm (on the sphere of
+    radius ``R``) around ``direction``. det ∇φ = 1 exactly: ``r′² dr′ = r² dr`` on every ray."""
+    c = torch.as_tensor(center, dtype=torch.float64)
+    d0 = torch.as_tensor(direction, dtype=torch.float64)
+    d0 = d0 / d0.norm()
+
+    def phi(p: Tensor) -> Tensor:
+        q = p - c.to(p)
+        r = q.norm(dim=-1)
+        d = q / r[..., None]
+        b = amplitude * torch.exp(-((d - d0.to(p)).pow(2).sum(-1)) * radius**2 / (2 * sigma**2))
+        r2 = (r**3 + 3 * radius**2 * b).pow(1.0 / 3.0)
+        return c.to(p) + d * r2[..., None]
+
+    return phi
+
+
+def twist_bulge_map(radius: float = 100.0, twist: float = 0.05, bulge: float = 5.0, sigma: float = 30.0,
+                    direction: Sequence[float] = (0.25, 1.0, 0.15), width: float = 80.0,
+                    center: Sequence[float] = (0.0, 0.0, 0.0)) -> Map:
+    """An isochoric deformation of a spherical shell patch facing +y (the scaffoldmaker sphere-shell case):
+    a non-uniform twist about the x axis (``twist`` radians at x = 0, varying by ±60 % over ``width`` mm; the
+    skin moves tangentially by about ``radius · twist``) followed by a radial bulge of ``bulge`` mm (normal
+    motion). det ∇φ = 1."""
+    rate = lambda x: twist * (1 + 0.6 * x / width)  # noqa: E731
+    return compose(twist_map(rate, 0, center), radial_bulge_map(bulge, direction, sigma, radius, center))

@@ -80,7 +80,8 @@ def test_volume_term_matters():
 
 def test_history_and_result_shape(sag_fit, sag):
     h = sag_fit.history
-    assert len(h) == sag_fit.metrics["iterations"] >= 2
+    assert len(h) == sag_fit.metrics["iterations"] >= 1
+    assert sag_fit.converged and sag_fit.metrics["stop_reason"] in ("decrease", "rms_change", "noise")
     for key in ("data", "smoothing", "volume_local", "attachment", "rms", "max", "volume_change_percent", "min_jacobian", "time_s"):
         assert key in h[0]
     assert h[-1]["rms"] < h[0]["rms"] or len(h) == 1
@@ -142,7 +143,7 @@ def test_rounds_from_initial_parameters_equal_one_multi_round_fit():
     from facemorph.builders import shell_mesh
 
     case = make_case("sag", shell_mesh((4, 3, 1)), n_points=1500, seed=3, n_attachments=15)
-    opts = dict(max_outer=2, max_inner=100, tol=0.0)
+    opts = dict(max_outer=2, max_inner=100, tol=0.0, decrease_tol=0.0)  # two rounds, whatever they gain
     both = _fit(case, **opts)
     first = _fit(case, **{**opts, "max_outer": 1})
     second = fit_surface(case.mesh, case.points, FitOptions(**{**opts, "max_outer": 1}), attachments=case.attachments,
@@ -165,23 +166,34 @@ def small_subjects():
     return mesh, cases
 
 
-@pytest.mark.parametrize("sliding", [1.0, 0.3])
-def test_batched_fit_equals_one_fit_per_subject(small_subjects, sliding):
+def _positions(mesh):
+    """The mesh at a grid of material points of every element (what a fit's result is judged by: the
+    parameters of weakly determined derivative modes may differ where the positions do not)."""
+    xi = mesh.sample_grid(4, include_boundary=True)
+    el = torch.arange(mesh.n_elements).repeat_interleave(len(xi))
+    return mesh.evaluate(el, xi.repeat(mesh.n_elements, 1))
+
+
+@pytest.mark.parametrize("data,sliding", [("surface", 1.0), ("point", 1.0), ("point", 0.3)])
+def test_batched_fit_equals_one_fit_per_subject(small_subjects, data, sliding):
     """Subjects of different sizes fitted as one batched problem get each subject's own fit (with the
-    point-to-point and the sliding data term)."""
+    point-to-surface, the point-to-point and the sliding data term). The preconditioner is factored in
+    float32, so rounding differences of the batched kernels move the L-BFGS path within the inner tolerance:
+    the fitted meshes agree to 1e-4 mm (measured: up to 5e-5, the point terms' rounds stopping a little
+    short of their minimum)."""
     from facemorph.fit import fit_surfaces
 
     mesh, cases = small_subjects
-    opts = FitOptions(max_outer=3, max_inner=40, sliding=sliding)
+    opts = FitOptions(max_outer=3, max_inner=40, data=data, sliding=sliding)
     batched = fit_surfaces(mesh, [c.points for c in cases], opts, attachments=[c.attachments for c in cases],
                            truth=[_material_rms(c) for c in cases])
     for c, rb in zip(cases, batched):
         ra = fit_surface(mesh, c.points, opts, attachments=c.attachments, truth=_material_rms(c))
         assert isinstance(rb, FitResult)
-        assert torch.allclose(rb.mesh.params, ra.mesh.params, atol=1e-6, rtol=0)
+        assert float((_positions(rb.mesh) - _positions(ra.mesh)).norm(dim=-1).max()) <= 1e-4
         assert rb.metrics["iterations"] == ra.metrics["iterations"]
         for k in ("rms_initial", "rms_final", "volume_change_percent", "material_rms_final"):
-            assert rb.metrics[k] == pytest.approx(ra.metrics[k], rel=1e-6, abs=1e-8), k
+            assert rb.metrics[k] == pytest.approx(ra.metrics[k], rel=1e-6, abs=1e-6), k
         assert rb.metrics["points"] == len(c.points) and rb.metrics["batch_size"] == 3
 
 
@@ -198,10 +210,14 @@ def test_batched_fit_isolates_a_failing_subject(small_subjects):
     assert out[1].elements
     alone = fit_surface(mesh, cases[0].points, opts, attachments=cases[0].attachments)
     assert isinstance(out[0], FitResult)
-    # Without the volume term (volume_local=0, needed to fold elements) the problem is poorly conditioned and
-    # rounding differences of the batched kernels grow to ~1e-3 mm; the data fit agrees to 1e-6.
-    assert torch.allclose(out[0].mesh.params, alone.mesh.params, atol=1e-2, rtol=0)
-    assert out[0].metrics["rms_final"] == pytest.approx(alone.metrics["rms_final"], rel=1e-6)
+    # Without the volume term (volume_local=0, needed to fold elements) the interior is left to the weak
+    # smoothing alone and rounding differences of the batched kernels move it (0.8 mm); the skin agrees.
+    skin = make_case("sag", mesh, n_points=500, seed=0).points
+    from facemorph.projection import project_to_faces
+
+    d0, d1 = (project_to_faces(r.mesh, skin, "skin").distance for r in (out[0], alone))
+    assert float((d0 - d1).abs().max()) <= 1e-2  # measured 3e-3 mm
+    assert out[0].metrics["rms_final"] == pytest.approx(alone.metrics["rms_final"], rel=1e-4)
 
 
 def test_batched_lbfgs_line_searches_are_per_subject():
@@ -273,11 +289,14 @@ def test_forms_over_live_local_dofs_equal_the_full_ones(monkeypatch):
                         m.param_label, m.param_version, m.element_ids, m.groups)
     assert m.live_dofs() is None and plain.live_dofs().tolist() == torch.nonzero(~cross).reshape(-1).tolist()
     case = make_case("cheek", plain, n_points=1200, seed=4, n_attachments=10)
-    for sliding in (1.0, 0.3):
-        opts = FitOptions(max_outer=2, tol=0.0, sliding=sliding)
+    for data, sliding in (("surface", 1.0), ("point", 1.0), ("point", 0.3)):
+        opts = FitOptions(max_outer=2, tol=0.0, data=data, sliding=sliding)
         live = fit_surface(case.mesh, case.points, opts, attachments=case.attachments)
         with monkeypatch.context() as mp:
             mp.setattr(HermiteMesh, "live_dofs", lambda self: None)
             full = fit_surface(case.mesh, case.points, opts, attachments=case.attachments)
-        torch.testing.assert_close(live.mesh.params, full.mesh.params, rtol=0, atol=1e-8)
-        assert live.metrics["rms_final"] == pytest.approx(full.metrics["rms_final"], rel=1e-9)
+        # The float32 preconditioner rounds the two block layouts differently: equal to the inner tolerance
+        # (parameters to 1e-5, measured 8e-6; the fitted meshes to 1e-6 mm).
+        torch.testing.assert_close(live.mesh.params, full.mesh.params, rtol=0, atol=5e-5)
+        assert float((_positions(live.mesh) - _positions(full.mesh)).norm(dim=-1).max()) <= 1e-5
+        assert live.metrics["rms_final"] == pytest.approx(full.metrics["rms_final"], rel=1e-8)
