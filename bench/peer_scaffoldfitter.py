@@ -86,7 +86,11 @@ import platform
 import tempfile
 import time
 
+import sys
+
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # bench/cases.py
 
 SIZE = (120.0, 80.0, 15.0)  # mm: x, y, thickness z
 SIGMA = 25.0  # mm: width of the bump
@@ -102,8 +106,13 @@ SF_SETTINGS = {
     "max_sub_iterations": 1,
 }
 
-#: facemorph FitOptions passed explicitly (everything else is the default; reasons in the docstring).
-FM_OPTIONS = {"exclude_boundary": False, "tol": 1e-3, "sliding": 0.3, "alpha": (1e-5, 1e-5), "beta": (1e-5, 1e-5, 1e-5)}
+#: facemorph FitOptions for the flat box (everything else is the default; reasons in the docstring): the
+#: point-to-point term with sliding, whose anchoring is the right prior for this truth (no tangential motion).
+FM_OPTIONS = {"data": "point", "sliding": 0.3, "smoothing_units": "xi", "alpha": (1e-5, 1e-5), "beta": (1e-5, 1e-5, 1e-5),
+              "volume_local": 100.0, "volume_smoothing": 1e-5, "exclude_boundary": False, "tol": 1e-3,
+              "decrease_tol": 0.0}
+#: ... and for the curved shell: facemorph's defaults (the point-to-surface term).
+FM_OPTIONS_SHELL: dict = {}
 
 
 # ---------------------------------------------------------------------------------------------- the problem
@@ -188,8 +197,8 @@ def make_reference(path: str, elements: tuple[int, int, int]) -> None:
     region.writeFile(path)
 
 
-def write_datapoints(path: str, points: np.ndarray) -> None:
-    """Zinc ``datapoints`` with coordinate field ``data_coordinates``, all in group ``top``."""
+def write_datapoints(path: str, points: np.ndarray, group_name: str = GROUP) -> None:
+    """Zinc ``datapoints`` with coordinate field ``data_coordinates``, all in group ``group_name``."""
     from cmlibs.zinc.context import Context
     from cmlibs.zinc.field import Field
 
@@ -205,7 +214,7 @@ def write_datapoints(path: str, points: np.ndarray) -> None:
     nt = datapoints.createNodetemplate()
     nt.defineField(coords)
     group = fm.createFieldGroup()
-    group.setName(GROUP)
+    group.setName(group_name)
     group.setManaged(True)
     ng = group.createNodesetGroup(datapoints)
     cache = fm.createFieldcache()
@@ -220,6 +229,9 @@ def write_datapoints(path: str, points: np.ndarray) -> None:
 
 class Problem:
     """Files, data, material points and truth of one comparison (see the module docstring)."""
+
+    group = GROUP
+    case = "box"
 
     def __init__(self, tmp: str, elements=(6, 4, 1), n_points=5000, amplitude=5.0, noise=0.2, seed=0,
                  n_material=N_MATERIAL):
@@ -259,14 +271,14 @@ class Problem:
         """
         from facemorph.mesh import MeshGroup
 
-        g = mesh.groups.get(GROUP)
+        g = mesh.groups.get(self.group)
         if g is not None and len(g.faces):
             return
-        rg = self.ref.groups[GROUP]
+        rg = self.ref.groups[self.group]
         el = mesh.element_index(self.ref.element_ids[rg.faces[:, 0]])
-        mesh.groups[GROUP] = MeshGroup(faces=np.stack([el, rg.faces[:, 1]], 1), nodes=rg.nodes)
+        mesh.groups[self.group] = MeshGroup(faces=np.stack([el, rg.faces[:, 1]], 1), nodes=rg.nodes)
         if notes is not None:
-            notes.append(f"the fitted scaffoldfitter file holds only its coordinate field, no groups: group {GROUP!r} "
+            notes.append(f"the fitted scaffoldfitter file holds only its coordinate field, no groups: group {self.group!r} "
                          "was taken from the reference by element identifier")
 
     def measure(self, mesh) -> dict:
@@ -276,7 +288,7 @@ class Problem:
         from facemorph.projection import project_to_faces
 
         with torch.no_grad():
-            pr = project_to_faces(mesh, torch.as_tensor(self.points, dtype=mesh.dtype), group=GROUP)
+            pr = project_to_faces(mesh, torch.as_tensor(self.points, dtype=mesh.dtype), group=self.group)
             d = pr.distance
             x = mesh.evaluate(torch.as_tensor(self.mat_el), torch.as_tensor(self.mat_xi, dtype=mesh.dtype)).numpy()
             V = float(mesh.volume())
@@ -291,6 +303,41 @@ class Problem:
             "material_rms_interior": float(np.sqrt(np.mean(err[: self.skin.start] ** 2))),
             "min_jacobian": minj,
         }
+
+
+class ShellProblem(Problem):
+    """The curved case: a patch of scaffoldmaker's ``3D Sphere Shell 1`` with cross derivatives (6 × 4 × 2
+    elements, 840 parameters, outer radius 100 mm, wall 15 mm, written by Zinc; ``bench/cases.py``) under
+    the isochoric twist-and-bulge of :func:`facemorph.synthetic.twist_bulge_map` (as much tangential skin
+    motion as normal, ~5 mm each); ``points`` noisy points area-uniform on the deformed skin, which they
+    cover exactly; material points in the volume and on the skin. ``truth_data_rms`` is the RMS distance of
+    the points to the exact deformed skin."""
+
+    group = "skin"
+    case = "shell"
+
+    def __init__(self, tmp: str, n_points=3000, noise=0.2, seed=0, n_material=N_MATERIAL):
+        import torch
+
+        from cases import shell_case, sphere_shell_patch
+        from facemorph.io.exformat import read_ex
+
+        os.makedirs(tmp, exist_ok=True)
+        self.tmp, self.noise = tmp, noise
+        self.model_path = os.path.join(tmp, "shell.exf")
+        self.data_path = os.path.join(tmp, "shell_data.exf")
+        sphere_shell_patch(self.model_path)
+        self.ref = ref = read_ex(self.model_path)
+        c = shell_case(ref, n_points, noise, seed, n_material=n_material)
+        self.points = c.points.numpy()
+        write_datapoints(self.data_path, self.points, self.group)
+        el, xi = c.material
+        self.mat_el, self.mat_xi = el.numpy(), xi.numpy()
+        self.skin = c.skin
+        with torch.no_grad():
+            self.V0 = float(ref.volume())
+        self.truth = c.material_truth().numpy()
+        self.truth_data_rms = c.noise_floor
 
 
 # ---------------------------------------------------------------------------------------------- the peers
@@ -332,20 +379,21 @@ def run_scaffoldfitter(model_path: str, data_path: str, out_path: str, s: dict, 
     return {"time_s": elapsed, "cpu_s": cpu, "load_s": t_load, "own_rms": rms, "own_max": mx}
 
 
-def run_facemorph(model_path: str, points: np.ndarray, options: dict) -> tuple[dict, object]:
+def run_facemorph(model_path: str, points: np.ndarray, options: dict, group: str = GROUP) -> tuple[dict, object]:
     """Read the model with ``read_ex`` and fit it with ``fit_surface``; returns (timings + metrics, mesh)."""
     import torch
 
     from facemorph.fit import FitOptions, fit_surface
     from facemorph.io.exformat import read_ex
 
-    opts = FitOptions(group=GROUP, **options)
+    opts = FitOptions(group=group, **options)
     t0, c0 = time.perf_counter(), time.process_time()
     mesh = read_ex(model_path)
     res = fit_surface(mesh, torch.as_tensor(points, dtype=torch.float64), opts)
     elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     m = res.metrics
     return {"time_s": elapsed, "cpu_s": cpu, "fit_time_s": m["time_s"], "iterations": m["iterations"],
+            "rounds": m["rounds"], "converged": m["converged"], "stop_reason": m["stop_reason"],
             "evaluations": m["evaluations"], "points_used": m["points_used"], "own_rms": m["rms_final"]}, res.mesh
 
 
@@ -370,7 +418,7 @@ def compare(prob: Problem, repeat: int = 2, sf_settings: dict | None = None, fm_
     notes: list[str] = []
 
     # warm-up: torch's lazy imports (torch._dynamo on the first L-BFGS step, scipy's KD-tree) are not timed
-    run_facemorph(prob.model_path, prob.points[:200], dict(fm_options, max_outer=1, max_inner=2))
+    run_facemorph(prob.model_path, prob.points[:200], dict(fm_options, max_outer=1, max_inner=2), prob.group)
     variants = [("scaffoldfitter", sf_settings)]
     if one_iteration and sf_settings["iterations"] != 1:
         variants.append(("scaffoldfitter_1iteration", dict(sf_settings, iterations=1)))
@@ -380,7 +428,7 @@ def compare(prob: Problem, repeat: int = 2, sf_settings: dict | None = None, fm_
     for _ in range(max(1, repeat)):
         for name, s in variants:
             for _ in range(max(1, fm_repeat)):
-                info, mesh = run_facemorph(prob.model_path, prob.points, fm_options)
+                info, mesh = run_facemorph(prob.model_path, prob.points, fm_options, prob.group)
                 fm_runs.append(info)
             path = os.path.join(prob.tmp, f"{name}_fitted.exf")
             sf_runs[name].append(run_scaffoldfitter(prob.model_path, prob.data_path, path, s))
@@ -388,6 +436,9 @@ def compare(prob: Problem, repeat: int = 2, sf_settings: dict | None = None, fm_
     fm["options"] = fm_options
     fm.update(prob.measure(mesh))
     out = {"facemorph": fm}
+    if fm_options:  # facemorph's defaults too, timed once
+        info, m_def = run_facemorph(prob.model_path, prob.points, {}, prob.group)
+        out["facemorph_defaults"] = {**info, **prob.measure(m_def)}
     for name, s in variants:
         path = os.path.join(prob.tmp, f"{name}_fitted.exf")
         sf = _best(sf_runs[name])
@@ -405,7 +456,14 @@ def compare(prob: Problem, repeat: int = 2, sf_settings: dict | None = None, fm_
         "faster_20x": out["speedup"] >= 20,
         "data_rms_equal_or_better": fm["data_rms"] <= sfm["data_rms"],
         "smaller_volume_change": abs(fm["volume_change_percent"]) < abs(sfm["volume_change_percent"]),
+        "lower_material_rms": fm["material_rms"] < sfm["material_rms"],
+        "data_rms_within_1pct_of_noise_floor": abs(fm["data_rms"] / prob.truth_data_rms - 1) <= 0.01,
     }
+    if prob.case == "shell":
+        out["goal"].update({"rounds_le_3": fm["rounds"] <= 3, "fit_le_1s": fm["fit_time_s"] <= 1.0,
+                            "volume_change_le_0.01pct": abs(fm["volume_change_percent"]) <= 0.01})
+    else:
+        out["goal"]["material_rms_le_0.05mm"] = fm["material_rms"] <= 0.05
     out["notes"] = sorted(set(notes))
     return out
 
@@ -432,7 +490,9 @@ def sweep(prob: Problem) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--points", type=int, default=5000)
+    ap.add_argument("--case", choices=["box", "shell"], default="box",
+                    help="box: the flat scaffoldmaker box; shell: the curved sphere-shell patch with cross derivatives")
+    ap.add_argument("--points", type=int, default=None, help="skin points (default: 5000 box, 3000 shell)")
     ap.add_argument("--elements", type=int, nargs=3, default=[6, 4, 1])
     ap.add_argument("--amplitude", type=float, default=5.0, help="mm")
     ap.add_argument("--noise", type=float, default=0.2, help="mm")
@@ -449,11 +509,15 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory(prefix="peer_sf_") as scratch:
-        prob = Problem(args.keep or scratch, args.elements, args.points, args.amplitude, args.noise, args.seed)
+        if args.case == "box":
+            prob = Problem(args.keep or scratch, args.elements, args.points or 5000, args.amplitude, args.noise, args.seed)
+        else:
+            prob = ShellProblem(args.keep or scratch, args.points or 3000, args.noise, args.seed)
         if args.sweep:
             sweep(prob)
             return
-        res = compare(prob, repeat=args.repeat, fm_repeat=args.fm_repeat)
+        res = compare(prob, repeat=args.repeat, fm_repeat=args.fm_repeat,
+                      fm_options=FM_OPTIONS if args.case == "box" else FM_OPTIONS_SHELL)
     import cmlibs.zinc.context
     import scaffoldfitter
 
@@ -463,10 +527,13 @@ def main() -> None:
         "machine": f"{platform.node()}, {platform.machine()}, {os.cpu_count()} cpus, load {os.getloadavg()[0]:.1f}, "
                    f"torch {torch.__version__} ({torch.get_num_threads()} threads), Zinc {zinc_version}, "
                    f"scaffoldfitter {getattr(scaffoldfitter, '__version__', '?')}",
-        "points": args.points,
-        "problem": {"size_mm": SIZE, "elements": args.elements, "amplitude_mm": args.amplitude, "sigma_mm": SIGMA,
-                    "noise_mm": args.noise, "seed": args.seed, "material_points": sum(N_MATERIAL),
-                    "volume_mm3": prob.V0, "truth_data_rms": prob.truth_data_rms},
+        "case": args.case,
+        "points": len(prob.points),
+        "problem": ({"size_mm": SIZE, "elements": args.elements, "amplitude_mm": args.amplitude, "sigma_mm": SIGMA}
+                    if args.case == "box" else {"mesh": "scaffoldmaker 3D Sphere Shell 1 patch", "elements": prob.ref.n_elements,
+                                                "parameters": prob.ref.n_params, "deformation": "twist_bulge_map"})
+                   | {"noise_mm": args.noise, "seed": args.seed, "material_points": sum(N_MATERIAL),
+                      "volume_mm3": prob.V0, "truth_data_rms": prob.truth_data_rms},
         **res,
     }
     print(json.dumps(result))

@@ -100,6 +100,7 @@ class FitOptions:
     beta: tuple[float, float, float] = (1e-2, 1e-2, 1e-2)  # second-order weights (11, 12, 22)
     volume_smoothing: float = 1e-4  # Sobolev norm of the displacement over the volume (α = β)
     through_thickness: float = 0.0  # the displacement's gradient across the wall, over the volume
+    displacement: float = 0.0  # the displacement itself, over the volume (rigid sliding costs something)
     smoothing_units: str = "relative"  # relative (dimensionless, × ℓ²) | xi (the paper's: mm² per unit ξ)
     volume_global: float = 0.0  # k of ((V − V₀)/V₀)² (× ℓ²)
     volume_local: float = 0.5  # k of ∫(J/J₀ − 1)² dV₀ / V₀ (× ℓ²; the default: pointwise incompressibility)
@@ -126,7 +127,7 @@ class FitOptions:
     preconditioner: str = "auto"  # auto | banded | sparse | dense | node (facemorph.precondition)
 
     def __post_init__(self) -> None:
-        for name in ("volume_global", "volume_local", "volume_smoothing", "through_thickness", "attachment_weight",
+        for name in ("volume_global", "volume_local", "volume_smoothing", "through_thickness", "displacement", "attachment_weight",
                      "robust_scale", "inner_tol", "tol", "decrease_tol", "edge_width", "divergence_factor"):
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0:
@@ -498,6 +499,10 @@ def _prepare(mesh, points, opts, weights, normals, attachments, initial, device,
                             f"(the wall's); they lie across directions {sorted((dirs + 1).tolist())}")
         smooth = smooth + through_thickness_term(ref, opts.through_thickness, int(dirs[0]), length=length,
                                                  dofs=live).unshifted(ref)
+    if opts.displacement:
+        from .objective import displacement_term
+
+        smooth = smooth + displacement_term(ref, opts.displacement, dofs=live).unshifted(ref)
     attach = None
     if any(a is not None for a in attachments):
         A = max(len(a[0]) for a in attachments if a is not None)
@@ -571,11 +576,12 @@ def _projector_vectors(proj) -> Tensor:
     return V
 
 
-def _data_blocks(prob: _Problem, proj, w: Tensor) -> Tensor:
-    """The round's data Hessian as coupled element blocks ``(B, E, 3L, 3L)``: exact for ``data="point"``,
-    the Gauss–Newton Hessian of the point-to-surface term for ``data="surface"``."""
+def _data_blocks(prob: _Problem, proj, w: Tensor, data=None) -> Tensor:
+    """The round's data Hessian as coupled element blocks ``(B, E, 3L, 3L)``: exact for ``data="point"``
+    (from the round's form ``data`` when given), the Gauss–Newton Hessian of the point-to-surface term for
+    ``data="surface"``."""
     if prob.opts.data == "point":
-        return 2 * _data_form(prob, proj, w).coupled_hessian()
+        return 2 * (data if isinstance(data, ElementQuadratic) else _data_form(prob, proj, w)).coupled_hessian()
     from .objective import gauss_newton_blocks
 
     H = gauss_newton_blocks(prob.ref, proj.elements, proj.xi, _projector_vectors(proj), w, prob.live)
@@ -671,14 +677,15 @@ def _objective_fn(prob: _Problem, data):
     return fun
 
 
-def _terms(prob: _Problem, state: _Round) -> dict[str, Tensor]:
-    """The objective's terms ``(B,)`` at a round's end, with its projections and weights (for the history)."""
+def _terms(prob: _Problem, state: _Round, data=None) -> dict[str, Tensor]:
+    """The objective's terms ``(B,)`` at a round's end, with its projections and weights (for the history;
+    ``data``: the point form of those projections, when at hand)."""
     u = state.u
     B = u.shape[0]
     if prob.opts.data == "surface":
         fd = (state.w * state.proj.distance**2).sum(-1) / state.w.sum(-1).clamp_min(1e-300)
     else:
-        fd = _data_form(prob, state.proj, state.w)(prob.ref, u)
+        fd = (data if isinstance(data, ElementQuadratic) else _data_form(prob, state.proj, state.w))(prob.ref, u)
     out = {"data": fd, "smoothing": prob.smooth(prob.ref, u).expand(B)}
     if prob.k_local or prob.k_global:
         g, l = volume_terms(prob.ref, u, prob.J0, prob.gw, prob.V0, dofs=prob.live)
@@ -710,6 +717,7 @@ def fit_surface(
     initial: Tensor | None = None,
     device=None,
     dtype: torch.dtype = torch.float64,
+    threads: int | str | None = "auto",
 ) -> FitResult:
     """Fit ``mesh``'s face group to ``points`` with volume preservation.
 
@@ -725,6 +733,7 @@ def fit_surface(
             ``mesh`` stays the reference of the volume and smoothing terms; held rows keep ``mesh``'s values.
             ``metrics["rms_initial"]`` is always the reference's, ``metrics["rms_start"]`` the start's.
         device, dtype: where and in what precision to fit (float64 on the CPU by default).
+        threads: torch and BLAS threads for the fit (see :func:`fit_surfaces`).
 
     Returns:
         a :class:`FitResult` with the fitted mesh (same topology, ids and groups); ``metrics["converged"]``
@@ -746,6 +755,7 @@ def fit_surface(
         initial=None if initial is None else [initial],
         device=device,
         dtype=dtype,
+        threads=threads,
     )
     if isinstance(res, BaseException):
         raise res
@@ -766,6 +776,7 @@ def fit_surfaces(
     device=None,
     dtype: torch.dtype = torch.float64,
     measure_reference: bool = True,
+    threads: int | str | None = "auto",
 ) -> list[FitResult | FitError]:
     """Fit one template to B subjects' points as one batched problem (the leading batch dimension of the
     parameters): one projection, one objective evaluation and one inner solver call serve all subjects.
@@ -780,13 +791,26 @@ def fit_surfaces(
     callers of earlier versions: the data are always projected onto the reference (the points in use are
     decided there), and ``rms_initial`` is always the reference's.
 
+    ``threads``: torch and BLAS threads for the fit (:func:`facemorph.threads.resolve`; ``"auto"``: one
+    unless the problem is large and cores are free; ``None``: the current settings), restored after.
+
     Returns:
         one :class:`FitResult` or :class:`FitError` per subject, in order.
 
     Raises:
         MeshError: bad input (NaN points, missing group, no usable data for a subject: named by index).
     """
+    from .threads import limited, resolve
+
     opts = options or FitOptions()
+    n_unknowns = 3 * len(free_rows(mesh, opts.fixed)) if opts.fixed else 3 * mesh.n_params
+    with limited(resolve(threads, n_unknowns)):
+        return _fit_surfaces(mesh, points, opts, weights, normals, attachments, truth, callback, initial, device,
+                             dtype)
+
+
+def _fit_surfaces(mesh, points, opts, weights, normals, attachments, truth, callback, initial, device, dtype):
+    """:func:`fit_surfaces` under its thread setting."""
     t_start = time.perf_counter()
     prob, u_start = _prepare(mesh, points, opts, weights, normals, attachments, initial, device, dtype)
     B = prob.B
@@ -819,16 +843,16 @@ def fit_surfaces(
     results: list[FitResult | FitError | None] = [None] * B
     active = torch.ones(B, dtype=torch.bool, device=prob.ref.device)
     stop = ["max_outer"] * B
-    with torch.no_grad():
-        f_initial = [max(float(sum(v[b] for v in _terms(prob, state).values())), 1e-300) for b in range(B)]
-    kinds = set()
     data = _data_term(prob, state)
+    with torch.no_grad():
+        f_initial = [max(float(sum(v[b] for v in _terms(prob, state, data).values())), 1e-300) for b in range(B)]
+    kinds = set()
     start_eval = None  # fun at the round's start, when the previous round's end test evaluated it
     from .lbfgs import lbfgs
 
     for outer in range(opts.max_outer):
         t_it = time.perf_counter()
-        pre = _Preconditioners(prob, state.u, _data_blocks(prob, state.proj, state.w), active)
+        pre = _Preconditioners(prob, state.u, _data_blocks(prob, state.proj, state.w, data), active)
         kinds.add(pre.kind)
         fun = _objective_fn(prob, data)
         if start_eval is None:
@@ -854,7 +878,7 @@ def fit_surfaces(
         if opts.max_inner > 1 and bool(more.any()):
             u1 = prob.params(x).detach()
             p1 = _expand(prob, data, data.proj) if isinstance(data, _SurfaceData) else state.proj
-            pre = _Preconditioners(prob, u1, _data_blocks(prob, p1, state.w), more)
+            pre = _Preconditioners(prob, u1, _data_blocks(prob, p1, state.w, data), more)
             x2, info2 = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
                               active=more, first_step=1.0, precondition=pre.apply, start=info.at_end())
             x = torch.where(more[:, None], x2, x)
@@ -870,7 +894,7 @@ def fit_surfaces(
         start_eval = _objective_fn(prob, data)(x)
         dec = 0.5 * (start_eval[1] * pre.apply(start_eval[1])).sum(-1)
         with torch.no_grad():
-            tv_all = _terms(prob, state)
+            tv_all = _terms(prob, state, data)
             V = prob.ref.volume(params=u_new).reshape(B)
         for b in range(B):
             if not bool(active[b]):

@@ -44,6 +44,7 @@ __all__ = [
     "smoothing_term",
     "volume_smoothing_term",
     "through_thickness_term",
+    "displacement_term",
     "length_scale",
     "volume_terms",
     "global_volume_penalty",
@@ -556,6 +557,28 @@ def through_thickness_term(
     alphas = [0.0] * mesh.dim
     alphas[int(direction)] = float(weight)
     return volume_smoothing_term(mesh, alphas, 0.0, order, reference, dofs, length)
+
+
+def displacement_term(
+    mesh: HermiteMesh,
+    weight: float,
+    order: int = 4,
+    reference: Tensor | None = None,
+    dofs: Tensor | None = None,
+) -> ElementQuadratic:
+    """The zeroth-order prior ``weight · (1/V) ∫ ‖Δx‖² dV`` (mm², like the data term: no length scale).
+
+    Every other prior is blind to rigid motions, and skin data see a sliding of the skin along itself only
+    at its edges and features: without an attachment, landmark or this term, a free deep surface lets the
+    tissue slide at almost no cost. A small weight makes that motion cost what it should, little."""
+    pts, w = hermite.gauss_rule(mesh.dim, order, mesh.dtype, mesh.device)
+    E, L = mesh.n_elements, (mesh.n_local if dofs is None else len(dofs))
+    _, vol = _element_metric(mesh, order)
+    G0 = _gram(mesh, pts, [(0,) * mesh.dim], w[:, None], dofs)  # (L, L)
+    H = (weight * vol / vol.sum())[:, None, None] * G0
+    zero = torch.zeros(E, L, 3, dtype=mesh.dtype, device=mesh.device)
+    return ElementQuadratic(H, zero, torch.zeros((), dtype=mesh.dtype, device=mesh.device), 1.0,
+                            (mesh.params if reference is None else reference).detach(), dofs)
 
 
 def _gauss_jacobians(mesh: HermiteMesh, u: Tensor, order: int, dofs: Tensor | None = None) -> tuple[Tensor, Tensor]:

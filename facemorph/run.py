@@ -31,7 +31,8 @@ with the same parameters to the last bit on the same machine and thread count (`
 checks 1e-12); ``--resume`` with a larger
 ``fit.max_outer`` continues a finished run as if it had been asked for more rounds from the start. Only
 ``fit.max_outer``, ``name`` and ``output.*`` may change on resume; any other difference is an error. The
-ICP stopping rule is fit_surface's (data RMS change below ``fit.tol``).
+ICP stopping rule is fit_surface's (:data:`facemorph.fit.STOP_REASONS`: the predicted remaining decrease, the
+data RMS change or the noise level; ``stop_reason`` in ``metrics.jsonl`` and ``metrics.json`` says which).
 
 Each round is one ``fit_surface`` call with ``max_outer=1`` started from the checkpointed parameters
 (``initial=``) while the original model stays the reference of the volume and smoothing terms, so a run of
@@ -695,8 +696,8 @@ def _rounds(runs: Sequence[_Run], callback: Callable[[int, dict], None] | None) 
             k = len(r.history) + 1
             r.params = res.mesh.params.detach().to("cpu", torch.float64).clone()
             rec = dict(recs[b][-1])
-            prev, rms = res.metrics["rms_start"], res.metrics["rms_final"]
-            r.converged = abs(prev - rms) <= opts.tol * max(prev, 1e-12)  # fit_surface's own stopping rule
+            prev = res.metrics["rms_start"]
+            r.converged = bool(res.metrics["converged"])  # the fit's own stopping rule (fit.STOP_REASONS)
             V = float(ref.with_params(r.params).volume())
             rec.update({
                 "round": k,
@@ -808,6 +809,10 @@ def _metrics(cfg: RunConfig, inp: Inputs, fitted: HermiteMesh, moved: dict, hist
             "rounds": len(history),
             "max_rounds": cfg.fit.max_outer,
             "converged": converged,
+            "stop_reason": last.get("stop_reason") or ("max_outer" if not converged else None),
+            "points_edge_kept": last.get("points_edge_kept"),
+            "points_edge_excluded": last.get("points_edge_excluded"),
+            "length_scale_mm": last.get("length_scale_mm"),
             "rms_initial": first["rms_initial"],
             "rms_final": last["rms"],
             "max_final": last["max"],

@@ -38,16 +38,16 @@ def test_batch_bench_quick(batch_bench, tmp_path, capsys):
         assert c["exit_code"] == 0 and c["done"] == S, c
         for k in ("wall_s", "cpu_s", "subjects_per_min"):
             assert c[k] > 0, (c["name"], k)
-        assert c["max_abs_param_diff_mm"] <= 1e-5, c
+        assert c["max_abs_param_diff_mm"] <= 1e-3, c  # float32 preconditioner: batched and single fits agree to the inner tolerance
     assert cli["configs"][0]["subject_rounds_in_batched_fits"] == 0
     assert cli["configs"][2]["subject_rounds_in_batched_fits"] > 0  # the batched run did fit subjects together
-    assert cli["max_abs_param_diff_mm"] <= 1e-5
-    assert cli["reference_vs_fit_surface_max_abs_diff_mm"] <= 1e-5
+    assert cli["max_abs_param_diff_mm"] <= 1e-3
+    assert cli["reference_vs_fit_surface_max_abs_diff_mm"] <= 1e-3
     fit = res["fit"]
     assert [r["B"] for r in fit["rows"]] == [1, 2]
     for r in fit["rows"]:
         for k in ("batched_s", "loop_s", "batched_subjects_per_min", "loop_subjects_per_min", "speedup"):
             assert r[k] > 0, (r["B"], k)
         assert len(r["rounds_batched"]) == len(r["rounds_loop"]) == r["B"]
-        assert r["max_abs_param_diff_mm"] <= 1e-5, r
-    assert fit["max_abs_param_diff_mm"] <= 1e-5
+        assert r["max_abs_param_diff_mm"] <= 1e-3, r
+    assert fit["max_abs_param_diff_mm"] <= 1e-3

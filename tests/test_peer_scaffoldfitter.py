@@ -66,7 +66,8 @@ def test_sliding_reaches_the_edge_points_in_fewer_rounds(bench, tmp_path):
     import torch
 
     prob = bench.Problem(str(tmp_path), elements=(3, 2, 1), n_points=1500, seed=2, n_material=(100, 50))
-    base = dict(exclude_boundary=False, tol=0.0, max_outer=2, alpha=(1e-5, 1e-5), beta=(1e-5, 1e-5, 1e-5))
+    base = dict(exclude_boundary=False, tol=0.0, decrease_tol=0.0, max_outer=2, data="point", smoothing_units="xi",
+                volume_local=100.0, volume_smoothing=1e-5, alpha=(1e-5, 1e-5), beta=(1e-5, 1e-5, 1e-5))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

@@ -24,7 +24,7 @@ from facemorph.runconfig import config_from_dict, dump_config, load_config
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 DEMO = CONFIGS / "demo.yaml"
 SMALL = ["model.shape=[6, 4, 1]", "scan.synthetic.points=1500", "scan.synthetic.material_points=400",
-         "scan.synthetic.muscle_points=300", "scan.synthetic.attachments=20", "fit.tol=0"]
+         "scan.synthetic.muscle_points=300", "scan.synthetic.attachments=20", "fit.tol=0", "fit.decrease_tol=0"]
 QUICK = SMALL + ["output.figures=false", "output.formats=[exf]"]
 
 
@@ -116,7 +116,7 @@ def test_includes_resolve_paths_against_their_file_and_overrides_win(tmp_path):
 def test_dotted_overrides_and_defaults():
     cfg = load_config(DEMO, ["fit.volume_local=10", "scan.synthetic.points=2000", "fit.alpha=[0.1, 0.2]"])
     assert cfg.fit.volume_local == 10.0 and cfg.scan.synthetic.points == 2000 and cfg.fit.alpha == (0.1, 0.2)
-    assert cfg.fit.max_inner == 100 and cfg.transfer.outside == "error" and cfg.name == "demo"
+    assert cfg.fit.max_inner == 20 and cfg.transfer.outside == "error" and cfg.name == "demo"
     assert cfg.registration.options.scale is True  # RegistrationOptions defaults, laid flat under registration
     d = config_from_dict({"model": {"builtin": "shell"}, "scan": {"synthetic": {}}}, {"registration.icp": False})
     assert d.registration.options.icp is False and d.scan.synthetic.case == "sag"
@@ -355,7 +355,11 @@ def test_run_many_fits_subjects_as_one_batch_like_separate_runs(tmp_path):
     for cfg, res, d in zip(cfgs, done, dirs[:3]):
         assert (d / "DONE").exists() and (d / "metrics.json").exists()
         alone = run(cfg, run_dir=tmp_path / f"alone_{d.name}")
-        torch.testing.assert_close(res.host.params, alone.host.params, atol=1e-6, rtol=0)
-        assert res.metrics["fit"]["rms_final"] == pytest.approx(alone.metrics["fit"]["rms_final"], rel=1e-7)
+        # The float32 preconditioner: batched and single fits agree to the inner tolerance (measured 3e-4 mm).
+        xi = res.host.sample_grid(3, include_boundary=True)
+        el = torch.arange(res.host.n_elements).repeat_interleave(len(xi))
+        xs = xi.repeat(res.host.n_elements, 1)
+        assert float((res.host.evaluate(el, xs) - alone.host.evaluate(el, xs)).norm(dim=-1).max()) <= 1e-3
+        assert res.metrics["fit"]["rms_final"] == pytest.approx(alone.metrics["fit"]["rms_final"], rel=1e-5)
         assert all(h.get("batch_size") == 3 for h in res.history)
         assert "round 2/2" in (d / "run.log").read_text()
