@@ -1651,6 +1651,8 @@ def cli_batch(args) -> int:
     """``facemorph batch CONFIG [key=value ...] [--dry-run] [-q | -v]`` (see :mod:`facemorph.cli`)."""
     quiet = bool(getattr(args, "quiet", False))
     overrides = list(getattr(args, "overrides", None) or ())
+    if getattr(args, "threads", None) is not None:
+        overrides.append(f"threads={args.threads}")
     if getattr(args, "dry_run", False):
         print(format_plan(plan_batch(args.config, overrides)), end="")
         return 0

@@ -200,7 +200,7 @@ def _cmd_fit_surface(args) -> int:
     try:
         result = fit_surface(
             mesh, torch.as_tensor(pts), options, normals=None if normals is None else torch.as_tensor(normals),
-            callback=progress,
+            callback=progress, threads=args.threads,
         )
     finally:
         if bar is not None:
@@ -234,6 +234,21 @@ def _cmd_batch(args) -> int:
 
 def _cmd_embed(args) -> int:
     """``facemorph embed``: carry a host's deformation into slave meshes / point sets / triangle meshes."""
+    ref = _read(args.host_ref, args.field)
+    dfm = _read(args.host_deformed, args.field)
+    ref.check_same_topology(dfm, "reference and deformed hosts")
+    outdir = Path(args.output)
+    outdir.mkdir(parents=True, exist_ok=True)
+    from .threads import limited, resolve
+
+    with limited(resolve(args.threads, 3 * ref.n_params)):
+        for slave_path in args.slaves:
+            _embed_one(args, ref, dfm, Path(slave_path), outdir)
+    return 0
+
+
+def _embed_one(args, ref, dfm, sp: Path, outdir: Path) -> None:
+    """One slave of ``facemorph embed``: read, embed in ``ref``, carry to ``dfm``, write into ``outdir``."""
     import numpy as np
     import torch
 
@@ -242,40 +257,32 @@ def _cmd_embed(args) -> int:
     from .io.atomic import atomic_write
     from .io.points import read_points, write_points
 
-    ref = _read(args.host_ref, args.field)
-    dfm = _read(args.host_deformed, args.field)
-    ref.check_same_topology(dfm, "reference and deformed hosts")
-    outdir = Path(args.output)
-    outdir.mkdir(parents=True, exist_ok=True)
-    for slave_path in args.slaves:
-        sp = Path(slave_path)
-        suffix = sp.suffix.lower()
-        target = outdir / sp.name
-        if suffix in EX_SUFFIXES or suffix in (".exnode", ".exelem"):
-            slave = _read(str(sp), args.field)
-            moved = embed(ref, slave, outside=args.outside).transfer(dfm)
-            if target.suffix.lower() not in _EX_OUT:
-                target = target.with_suffix(".exf")
-            _write(moved, str(target), args.field)
-        elif suffix in (".ply", ".obj", ".stl", ".off"):
-            import trimesh
+    suffix = sp.suffix.lower()
+    target = outdir / sp.name
+    if suffix in EX_SUFFIXES or suffix in (".exnode", ".exelem"):
+        slave = _read(str(sp), args.field)
+        moved = embed(ref, slave, outside=args.outside).transfer(dfm)
+        if target.suffix.lower() not in _EX_OUT:
+            target = target.with_suffix(".exf")
+        _write(moved, str(target), args.field)
+    elif suffix in (".ply", ".obj", ".stl", ".off"):
+        import trimesh
 
-            tm = trimesh.load(str(sp), force="mesh", process=False)
-            verts = torch.as_tensor(np.asarray(tm.vertices, dtype=np.float64))
-            faces = np.asarray(tm.faces, dtype=np.int64)
-            moved = embed(ref, (verts, faces), outside=args.outside).transfer(dfm)
-            out_tm = trimesh.Trimesh(moved.vertices.detach().numpy(), faces, process=False)
-            atomic_write(target, lambda tmp: out_tm.export(tmp, file_type=suffix[1:]))
-        elif suffix in (".csv", ".npy", ".xyz"):
-            pts, _ = read_points(sp)
-            moved = embed(ref, torch.as_tensor(pts), outside=args.outside).transfer(dfm)
-            if suffix == ".xyz":
-                target = target.with_suffix(".csv")
-            write_points(moved.detach().numpy(), target)
-        else:
-            raise FileFormatError(sp, None, "slaves must be EX meshes, .ply/.obj/.stl/.off surfaces or .csv/.npy points")
-        print(f"wrote {target}")
-    return 0
+        tm = trimesh.load(str(sp), force="mesh", process=False)
+        verts = torch.as_tensor(np.asarray(tm.vertices, dtype=np.float64))
+        faces = np.asarray(tm.faces, dtype=np.int64)
+        moved = embed(ref, (verts, faces), outside=args.outside).transfer(dfm)
+        out_tm = trimesh.Trimesh(moved.vertices.detach().numpy(), faces, process=False)
+        atomic_write(target, lambda tmp: out_tm.export(tmp, file_type=suffix[1:]))
+    elif suffix in (".csv", ".npy", ".xyz"):
+        pts, _ = read_points(sp)
+        moved = embed(ref, torch.as_tensor(pts), outside=args.outside).transfer(dfm)
+        if suffix == ".xyz":
+            target = target.with_suffix(".csv")
+        write_points(moved.detach().numpy(), target)
+    else:
+        raise FileFormatError(sp, None, "slaves must be EX meshes, .ply/.obj/.stl/.off surfaces or .csv/.npy points")
+    print(f"wrote {target}")
 
 
 def _cmd_synthetic(args) -> int:
@@ -391,6 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--field", default="coordinates", help="coordinate field (default: coordinates)")
     q.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     q.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    q.add_argument("--threads", default="auto", metavar="N|auto",
+                   help="torch and BLAS threads (default auto: 1 unless the problem is large and cores are free)")
     q.set_defaults(func=_cmd_fit_surface)
 
     q = sub.add_parser("fit", parents=[common], help="run a YAML-configured, resumable fit (model, scan, muscles)",
@@ -407,6 +416,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--run-dir", default=None, metavar="DIR", help="run directory (default: output.dir, else "
                    "runs/<name>-<YYYYmmdd-HHMMSS>)")
     q.add_argument("-q", "--quiet", action="store_true", help="no progress bar or table: print the run directory only")
+    q.add_argument("--threads", default=None, metavar="N|auto",
+                   help="torch and BLAS threads (the config's threads, default auto)")
     q.set_defaults(func=_cmd_fit)
 
     q = sub.add_parser("batch", parents=[common], help="run a population batch: one fit per subject of a manifest",
@@ -430,6 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--dry-run", action="store_true",
                    help="check everything and list which subjects would run, resume or be skipped, and why")
     q.add_argument("-q", "--quiet", action="store_true", help="no progress bar or report: print the batch directory only")
+    q.add_argument("--threads", default=None, metavar="N", type=int, help="torch and BLAS threads per worker (the "
+                   "batch config's threads, default 1)")
     q.set_defaults(func=_cmd_batch)
 
     q = sub.add_parser("embed", parents=[common], help="carry a host's deformation into embedded meshes/points",
@@ -443,6 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--outside", default="error", choices=["error", "nearest", "extrapolate"],
                    help="slave points outside the host: error (default), nearest boundary point, or extrapolate")
     q.add_argument("--field", default="coordinates", help="coordinate field (default: coordinates)")
+    q.add_argument("--threads", default="auto", metavar="N|auto", help="torch and BLAS threads (default auto)")
     q.set_defaults(func=_cmd_embed)
     q = sub.add_parser("synthetic", parents=[common], help="make a synthetic skin scan of a known deformation",
                        description="Sample a face group of MESH area-uniformly after a known, exactly volume-"

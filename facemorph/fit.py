@@ -57,6 +57,9 @@ log = logging.getLogger(__name__)
 #: Gauss order of the volume terms' Gauss–Newton blocks: the objective's own 5-point rule (a 3-point rule
 #: misjudged the softest modes' curvature by 1.6×, and L-BFGS then crept).
 GN_ORDER = 5
+#: A round factors its Gauss–Newton Hessian a second time (after its first step) only below this cost
+#: (n·b² flops of the banded factorization, about a second on one core); above it, once a round.
+REFACTOR_FLOPS = 5e10
 
 #: Why a fit stopped (``metrics["stop_reason"]``).
 STOP_REASONS = {
@@ -849,6 +852,9 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, truth, call
     kinds = set()
     start_eval = None  # fun at the round's start, when the previous round's end test evaluated it
     from .lbfgs import lbfgs
+    from .precondition import cost
+
+    refactor_ok = prob.ref.device.type != "cpu" or cost(prob.pattern) <= REFACTOR_FLOPS
 
     for outer in range(opts.max_outer):
         t_it = time.perf_counter()
@@ -862,10 +868,11 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, truth, call
                         active=active, first_step=1.0, precondition=pre.apply, start=start_eval)
         # Where the Gauss–Newton step took the objective below half its start, the state moved far (the
         # volume term's Hessian and the normals move with it): the factor is rebuilt where the step ended
-        # and L-BFGS goes on from there. Elsewhere the round's factor serves the whole round.
+        # and L-BFGS goes on from there. Elsewhere, and where a factorization costs more than a second
+        # (large meshes: one factorization a round), the round's factor serves the whole round.
         more = active & ~info.converged & (info.iterations > 0)
         f_round = start_eval[0] if start_eval is not None else f_first
-        far = info.f < 0.5 * f_round
+        far = (info.f < 0.5 * f_round) & bool(refactor_ok)
         if opts.max_inner > 1 and bool((more & ~far).any()):
             near = more & ~far
             x_b, info_b = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,

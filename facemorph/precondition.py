@@ -27,7 +27,7 @@ from torch import Tensor
 from .errors import FacemorphError
 from .mesh import HermiteMesh
 
-__all__ = ["HessianPattern", "BandedCholesky", "SparseLU", "DenseCholesky", "NodeBlocks", "factor", "KINDS"]
+__all__ = ["HessianPattern", "BandedCholesky", "SparseLU", "DenseCholesky", "NodeBlocks", "factor", "cost", "KINDS"]
 
 log = logging.getLogger(__name__)
 
@@ -35,8 +35,9 @@ log = logging.getLogger(__name__)
 #: CPU; dense elsewhere).
 KINDS = ("auto", "banded", "sparse", "dense", "node")
 
-# Banded factorizations cost n·b² flops; above this (about 2 s on one core in float32) SuperLU is used.
-_BAND_FLOPS = 6e10
+# Banded factorizations cost n·b² flops: measured on the 1,000-element shell (39,312 unknowns, b = 3,119,
+# n·b² = 3.8e11) 5.5 s in float32 against SuperLU's 20 s. Above this (~30 s on one core) SuperLU is used.
+_BAND_FLOPS = 2e12
 
 
 class HessianPattern:
@@ -330,6 +331,13 @@ class NodeBlocks:
         X = torch.cholesky_solve(P.to(self.L), self.L).to(G)
         out = X.reshape(self.n_slots, 3 * k).index_select(0, self.slot).reshape(self.n_rows * 3, k)
         return out[:, 0] if vec else out
+
+
+def cost(pattern: HessianPattern) -> float:
+    """The flops of one factorization of ``pattern`` by the CPU's default (banded) kind, ``n · b²``: what the
+    fit weighs against an evaluation when it decides whether to factor again within a round."""
+    _, b, _, _ = pattern.band()
+    return pattern.n * float(b) ** 2
 
 
 def factor(kind: str, pattern: HessianPattern, values: Tensor):

@@ -821,23 +821,20 @@ class SurfaceTracker:
     def data_term(self, params: Tensor, weights: Tensor) -> Tensor:
         """``Σ_n w_n ‖x(e_n, ξ_n; u) − p_n‖²`` ``(B,)`` at the current closest points, differentiable in
         ``params`` ``(B, P, 3)`` (``weights`` ``(B, N)``). At closest points its gradient at fixed ξ is the
-        gradient of the squared distances themselves."""
+        gradient of the squared distances themselves. The residuals are formed point by point (16 bicubic
+        functions each) rather than through expanded normal equations, whose constant ``Σ w ‖p‖²`` would
+        cancel against the rest to the digits the line search needs."""
         B = params.shape[0]
         F = len(self.faces)
         C = hermite_coefficients(self.mesh, params)  # (B, E, 4, 4, 4, 3)
         Q = _face_coefficients(C, self.faces, self.mesh.dim).reshape(B * F, 16, 3)  # [a_u * 4 + a_v]
         with torch.no_grad():
-            w = weights.reshape(-1).to(self.p)
             pu = _h4_orders(self.uv[:, 0], 1)[:, 0]  # (M, 4)
             pv = _h4_orders(self.uv[:, 1], 1)[:, 0]
             phi = (pu[:, :, None] * pv[:, None, :]).reshape(-1, 16)
-            key = self.sub * F + self.row
-            wphi = phi * w[:, None]
-            M = phi.new_zeros(B * F, 16, 16).index_add_(0, key, wphi[:, :, None] * phi[:, None, :])
-            R = phi.new_zeros(B * F, 16, 3).index_add_(0, key, wphi[:, :, None] * self.p[:, None, :])
-            c = (w * (self.p * self.p).sum(-1)).reshape(B, -1).sum(-1)
-        quad = (Q * (M @ Q - 2 * R)).sum((-1, -2)).reshape(B, F).sum(-1)
-        return quad + c
+        x = (Q.index_select(0, self.sub * F + self.row) * phi[:, :, None]).sum(1)  # (M, 3)
+        r = x - self.p
+        return (weights.reshape(-1).to(r) * (r * r).sum(-1)).reshape(B, -1).sum(-1)
 
 
 # ---------------------------------------------------------------------------------------------- embedding

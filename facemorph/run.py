@@ -685,7 +685,7 @@ def _rounds(runs: Sequence[_Run], callback: Callable[[int, dict], None] | None) 
             normals=[runs[i].inp.normals for i in act], attachments=[runs[i].inp.attachments for i in act],
             truth=[truths[i] for i in act], callback=lambda b, rec: recs[b].append(rec),
             initial=[runs[i].params for i in act], device=runs[act[0]].inp.device, dtype=runs[act[0]].inp.dtype,
-            measure_reference=False,  # each round reports its start (rms_start); the reference's is not needed
+            threads=runs[0].cfg.threads,
         )
         for b, (i, res) in enumerate(zip(act, out)):
             r = runs[i]
@@ -1137,7 +1137,10 @@ def cli_fit(args) -> int:
     """``facemorph fit CONFIG [key=value ...] [--resume] [--run-dir DIR] [-q | -v]`` (see :mod:`facemorph.cli`)."""
     from tqdm import tqdm
 
-    cfg = load_config(args.config, list(args.overrides or ()))
+    overrides = list(args.overrides or ())
+    if getattr(args, "threads", None) is not None:
+        overrides.append(f"threads={args.threads}")
+    cfg = load_config(args.config, overrides)
     quiet = bool(getattr(args, "quiet", False))
     bar = None if quiet else tqdm(total=cfg.fit.max_outer, desc="fit", unit="round", file=sys.stderr, leave=False,
                                   disable=None, dynamic_ncols=True)

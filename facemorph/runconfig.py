@@ -47,6 +47,7 @@ A run config has these sections (every key optional; defaults below)::
       window_size: [1200, 900]    # figure size in pixels
     device: cpu                   # cpu | cuda | cuda:N | auto
     dtype: float64                # float64 | float32
+    threads: auto                 # torch + BLAS threads: N, or auto (1 for problems where more do not pay)
     seed: 0
 
 **Paths.** Input paths (``model.host``, ``model.muscles``, ``model.folder``, ``scan.path``,
@@ -77,7 +78,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from .config import ConfigError, _check, parse_overrides
-from .errors import FileFormatError
+from .errors import FacemorphError, FileFormatError
 from .fit import FitOptions
 from .registration import RegistrationOptions
 
@@ -218,6 +219,7 @@ class RunConfig:
     device: str = "cpu"
     dtype: str = "float64"
     seed: int = 0
+    threads: int | str = "auto"
     source: str | None = field(default=None, compare=False)
     sources: dict = field(default_factory=dict, compare=False, repr=False)
 
@@ -443,6 +445,12 @@ def _validate(cfg: RunConfig) -> None:
             torch.device(dev)
         except (RuntimeError, ValueError):
             raise ConfigError(f"{cfg.where('device')}: device must be cpu, cuda, cuda:N or auto, got {dev!r}") from None
+    from .threads import resolve
+
+    try:
+        resolve(cfg.threads)
+    except FacemorphError as exc:
+        raise ConfigError(f"{cfg.where('threads')}: {exc}") from None
 
 
 # ------------------------------------------------------------------------------------------- loading

@@ -1,0 +1,325 @@
+"""The point-to-surface fit: its data term, the priors it adds, the Gauss–Newton preconditioner, scale-free
+weights, stopping and bad input. References: direct evaluation, finite differences of the re-projected
+distance, float64 gradcheck, dense solves, and the point-to-point fit's minimum."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from facemorph import MeshError
+from facemorph.builders import shell_mesh
+from facemorph.fit import FitOptions, _data_blocks, _metric, _prepare, fit_surface
+from facemorph.objective import (
+    gauss_newton_blocks,
+    length_scale,
+    quadratic_from_points,
+    smoothing_term,
+    through_thickness_term,
+    volume_smoothing_term,
+)
+from facemorph.projection import SurfaceTracker, project_to_faces
+from facemorph.synthetic import make_case
+
+
+@pytest.fixture(scope="module")
+def small():
+    mesh = shell_mesh((4, 3, 1))
+    case = make_case("sag", mesh, n_points=600, seed=5, n_attachments=10)
+    return mesh, case
+
+
+def _perturbed(mesh, scale=0.3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return mesh.params + scale * torch.randn(mesh.params.shape, dtype=mesh.dtype, generator=g)
+
+
+def _positions(mesh):
+    xi = mesh.sample_grid(4, include_boundary=True)
+    el = torch.arange(mesh.n_elements).repeat_interleave(len(xi))
+    return mesh.evaluate(el, xi.repeat(mesh.n_elements, 1))
+
+
+# ----------------------------------------------------------------------------------------------- data term
+def test_tracker_data_term_equals_direct_evaluation(small):
+    """Σ w ‖x(e, ξ; u) − p‖² through the faces' bicubic blocks equals evaluating the mesh at the points."""
+    mesh, case = small
+    u = _perturbed(mesh)
+    pts = case.points[None]
+    proj = project_to_faces(mesh.with_params(u[None]), pts, "skin")
+    tr = SurfaceTracker(mesh.with_params(u[None]), pts, proj, mesh.faces_of("skin"))
+    w = torch.rand(1, len(case.points), dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    got = tr.data_term(u[None], w)
+    x = mesh.evaluate(proj.elements[0], proj.xi[0], params=u)
+    want = (w[0] * ((x - case.points) ** 2).sum(-1)).sum()
+    torch.testing.assert_close(got[0], want, rtol=1e-12, atol=1e-9)
+    # and the squared distances themselves: the tracker's closest points are the projection's
+    torch.testing.assert_close(got[0], (w[0] * proj.distance[0] ** 2).sum(), rtol=1e-10, atol=1e-9)
+
+
+def test_tracker_data_term_gradcheck(small):
+    mesh, case = small
+    u = _perturbed(mesh)[None]
+    pts = case.points[None, :40]
+    # points 0.3 mm off the surface: values of order 1, so the finite differences resolve every entry
+    near = project_to_faces(mesh.with_params(u), pts, "skin")
+    pts = near.points_on_surface + 0.3 * near.normal
+    proj = project_to_faces(mesh.with_params(u), pts, "skin")
+    tr = SurfaceTracker(mesh.with_params(u), pts, proj, mesh.faces_of("skin"))
+    w = torch.ones(1, 40, dtype=torch.float64)
+    uu = u.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: tr.data_term(x, w), (uu,))
+
+
+def test_envelope_gradient_is_the_gradient_of_the_distance(small):
+    """At exact closest points the gradient at fixed ξ is the gradient of Σ dist²: central differences of
+    the exactly re-projected squared distances agree with it along random directions."""
+    mesh, case = small
+    u = _perturbed(mesh, 0.2)[None]
+    pts = case.points[None]
+    faces = mesh.faces_of("skin")
+
+    def dist2(params):
+        p = project_to_faces(mesh.with_params(params), pts, faces=faces)
+        return float((p.distance**2).sum())
+
+    proj = project_to_faces(mesh.with_params(u), pts, faces=faces)
+    tr = SurfaceTracker(mesh.with_params(u), pts, proj, faces)
+    uu = u.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(tr.data_term(uu, torch.ones(1, len(case.points), dtype=torch.float64)).sum(), uu)
+    gen = torch.Generator().manual_seed(3)
+    for _ in range(3):
+        d = torch.randn(u.shape, dtype=torch.float64, generator=gen)
+        eps = 1e-5
+        fd = (dist2(u + eps * d) - dist2(u - eps * d)) / (2 * eps)
+        assert fd == pytest.approx(float((g * d).sum()), rel=1e-5)
+
+
+def test_tracker_update_follows_a_moving_surface(small):
+    """After a small move the tracker's closest points equal a fresh exact projection."""
+    mesh, case = small
+    pts = case.points[None]
+    faces = mesh.faces_of("skin")
+    proj = project_to_faces(mesh.with_params(mesh.params[None]), pts, faces=faces)
+    tr = SurfaceTracker(mesh.with_params(mesh.params[None]), pts, proj, faces)
+    u = _perturbed(mesh, 0.5)[None]
+    tr.update(u)
+    exact = project_to_faces(mesh.with_params(u), pts, faces=faces)
+    torch.testing.assert_close(tr.projection().distance, exact.distance, rtol=0, atol=1e-8)
+
+
+def test_gauss_newton_blocks_equal_the_metric_form(small):
+    """The projector rows (normal; normal and in-plane normal beyond a free edge; three axes at a corner)
+    give the same blocks as the point-to-plane metric form G = n nᵀ / I − t tᵀ / I."""
+    mesh, case = small
+    pts = case.points * torch.tensor([1.3, 1.0, 1.3], dtype=torch.float64)  # some beyond the free edges
+    proj = project_to_faces(mesh.with_params(mesh.params[None]), pts[None], "skin")
+    assert bool(proj.on_boundary.any()) and bool((proj.edge_tangent.norm(dim=-1) == 0)[proj.on_boundary].any())
+    w = torch.rand(1, len(case.points), dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    opts = FitOptions()
+    prob, _ = _prepare(mesh, [pts], opts, None, None, None, None, None, torch.float64)
+    blocks = _data_blocks(prob, proj, w)
+    q = quadratic_from_points(mesh, proj.elements, proj.xi, pts[None], w, metric=_metric(proj, 0.0))
+    torch.testing.assert_close(blocks, 2 * q.coupled_hessian() / w.sum(), rtol=1e-10, atol=1e-12)
+    from facemorph.fit import _projector_vectors
+
+    V = _projector_vectors(proj)
+    G = (V[..., :, :, None] * V[..., :, None, :]).sum(-3)
+    torch.testing.assert_close(G, _metric(proj, 0.0), rtol=0, atol=1e-12)
+    raw = gauss_newton_blocks(mesh, proj.elements, proj.xi, V, w)
+    torch.testing.assert_close(raw, q.coupled_hessian(), rtol=1e-10, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------- priors
+def test_through_thickness_term_equals_direct_quadrature_and_ignores_in_wall_motion():
+    mesh = shell_mesh((3, 2, 2))
+    ell = length_scale(mesh, mesh.faces_of("skin"))
+    tt = through_thickness_term(mesh, 0.7, 2, length=ell)
+    u = _perturbed(mesh, 0.2, 4)
+    # direct: (1/V) Σ_e ∫ 0.7 ℓ² ‖∂Δx/∂ξ₃ / h₃,e‖² |det J| dξ by a 5-point rule, h₃,e the mean ‖∂X/∂ξ₃‖
+    from facemorph import hermite
+
+    pts, w = hermite.gauss_rule(3, 5, torch.float64)
+    total, V = 0.0, 0.0
+    for e in range(mesh.n_elements):
+        el = torch.full((len(pts),), e)
+        dX = mesh.dx_dxi(el, pts)
+        dU = mesh.dx_dxi(el, pts, params=u) - dX
+        p4, w4 = hermite.gauss_rule(3, 4, torch.float64)
+        h3 = float((mesh.dx_dxi(torch.full((len(p4),), e), p4)[..., 2].norm(dim=-1) * w4).sum() / w4.sum())
+        vol4 = float((torch.linalg.det(mesh.dx_dxi(torch.full((len(p4),), e), p4)).abs() * w4).sum())
+        total += vol4 * float((w * (dU[..., 2] ** 2).sum(-1)).sum()) * 0.7 * ell**2 / h3**2
+        V += vol4
+    assert float(tt(mesh, u)) == pytest.approx(total / V, rel=1e-10)
+    # a rigid translation costs nothing; so does a displacement that does not vary across the wall
+    shift = mesh.params.clone()
+    shift[torch.as_tensor(mesh.param_label == 0)] += torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    assert float(tt(mesh, shift)) == pytest.approx(0.0, abs=1e-18)
+    uu = u.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: tt(mesh, x), (uu,))
+
+
+def test_relative_smoothing_is_the_same_for_any_unit_and_refinement():
+    """Dimensionless weights: the same displacement field on a mesh in millimetres and in metres, and on a
+    mesh refined twice, costs the same (to the discretisation error)."""
+    phi = lambda X: X + torch.stack([0.02 * X[..., 2], 0.03 * torch.sin(X[..., 0] / 30.0) * 10, 0.01 * X[..., 0]], -1)  # noqa: E731
+    from facemorph.builders import shell_map, structured_mesh
+
+    def energy(shape, scale):
+        base = shell_mesh(shape)
+        moved = structured_mesh(lambda s: phi(shell_map()(s)), shape)
+        m = base.with_params(base.params * scale)
+        u = moved.params * scale
+        ell = length_scale(m, m.faces_of("skin"))
+        s = smoothing_term(m, m.faces_of("skin"), (1.0, 1.0), (1.0, 1.0, 1.0), length=ell)
+        v = volume_smoothing_term(m, 1.0, 1.0, length=ell)
+        return float(s(m, u)) / scale**2, float(v(m, u)) / scale**2
+
+    mm = energy((4, 3, 1), 1.0)
+    metres = energy((4, 3, 1), 1e-3)
+    fine = energy((8, 6, 1), 1.0)
+    for a, b in zip(mm, metres):
+        assert b == pytest.approx(a, rel=1e-9)
+    for a, b in zip(mm, fine):
+        assert b == pytest.approx(a, rel=0.15)
+
+
+def test_a_fit_in_metres_equals_the_fit_in_millimetres(small):
+    mesh, case = small
+    opts = FitOptions(max_outer=3)
+    a = fit_surface(mesh, case.points, opts, attachments=case.attachments)
+    ae, axi, at = case.attachments
+    m = mesh.with_params(mesh.params * 1e-3)
+    b = fit_surface(m, case.points * 1e-3, opts, attachments=(ae, axi, at * 1e-3))
+    assert b.metrics["rms_final"] * 1e3 == pytest.approx(a.metrics["rms_final"], rel=1e-4)
+    assert float((_positions(b.mesh) * 1e3 - _positions(a.mesh)).norm(dim=-1).max()) <= 1e-3
+    assert b.metrics["length_scale_mm"] * 1e3 == pytest.approx(a.metrics["length_scale_mm"], rel=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------- solver
+def test_point_to_point_and_point_to_surface_end_at_the_same_minimum(small):
+    """Where an ICP with fixed material points converges (its material points are then the closest points of
+    its own result), its minimum is a stationary point of the point-to-surface objective too: the
+    point-to-plane rounds (``data="point"``, ``sliding=0``) converge in 5 rounds to the point-to-surface
+    fit's minimum (1 round). The point-to-point term (``sliding=1``) heads there too, a little a round."""
+    mesh, case = small
+    base = dict(exclude_boundary=False, volume_smoothing=1e-3, alpha=(0.03, 0.03), beta=(0.03, 0.03, 0.03),
+                decrease_tol=1e-9, inner_tol=1e-9, max_inner=100, tol=0.0)
+    surf = fit_surface(mesh, case.points, FitOptions(**base), attachments=case.attachments)
+    plane = fit_surface(mesh, case.points, FitOptions(**base, data="point", sliding=0.0, max_outer=40),
+                        attachments=case.attachments)
+    p2p = fit_surface(mesh, case.points, FitOptions(**base, data="point", max_outer=8), attachments=case.attachments)
+    assert surf.converged and plane.converged
+    assert plane.metrics["rms_final"] == pytest.approx(surf.metrics["rms_final"], rel=1e-5)
+    assert float((_positions(plane.mesh) - _positions(surf.mesh)).norm(dim=-1).max()) <= 1e-3
+    assert surf.metrics["rounds"] < plane.metrics["rounds"]
+    # point-to-point: not there after 8 rounds, but on its way
+    assert not p2p.converged
+    assert surf.metrics["rms_final"] < p2p.metrics["rms_final"] < p2p.history[0]["rms"]
+
+
+def test_preconditioners_solve_the_assembled_matrix(small):
+    """Banded Cholesky, SuperLU and dense Cholesky all apply H⁻¹ (to float32 precision); the assembled
+    matrix equals Mᵀ blockdiag(H_e) M built from the sparse DOF matrix; node blocks give a positive map."""
+    from facemorph.precondition import BandedCholesky, DenseCholesky, HessianPattern, NodeBlocks, SparseLU
+
+    mesh, case = small
+    free = torch.arange(mesh.n_params)
+    pat = HessianPattern(mesh, free)
+    g = torch.Generator().manual_seed(7)
+    L = mesh.n_local
+    A = torch.randn(mesh.n_elements, 3 * L, 3 * L + 4, dtype=torch.float64, generator=g)
+    blocks = A @ A.transpose(1, 2) / (3 * L) + 1e-3 * torch.eye(3 * L, dtype=torch.float64)
+    H = pat.dense(pat.values(blocks))
+    # the reference assembly: M (E·L, P) ⊗ I₃ from dof_matrix
+    M = mesh.dof_matrix().to_dense()
+    M3 = torch.kron(M, torch.eye(3, dtype=torch.float64))  # rows (e, l, c), columns (p, c)
+    Bd = torch.block_diag(*blocks)
+    torch.testing.assert_close(H, M3.T @ Bd @ M3, rtol=1e-10, atol=1e-10)
+    rhs = torch.randn(pat.n, dtype=torch.float64, generator=g)
+    x = torch.linalg.solve(H, rhs)
+    for cls in (BandedCholesky, SparseLU, DenseCholesky):
+        y = cls(pat, pat.values(blocks)).apply(rhs)
+        assert float((y - x).norm() / x.norm()) < 1e-3, cls.__name__
+    nb = NodeBlocks(pat, pat.values(blocks)).apply(rhs)
+    assert float((nb * rhs).sum()) > 0
+
+
+def test_stop_reasons(small):
+    mesh, case = small
+    r = fit_surface(mesh, case.points, FitOptions(), attachments=case.attachments)
+    assert r.converged and r.metrics["stop_reason"] in ("decrease", "rms_change")
+    r = fit_surface(mesh, case.points, FitOptions(noise=0.5, decrease_tol=0.0, tol=0.0), attachments=case.attachments)
+    assert r.metrics["stop_reason"] == "noise" and r.metrics["rms_final"] <= 0.5
+    r = fit_surface(mesh, case.points, FitOptions(max_outer=1, decrease_tol=0.0, tol=0.0), attachments=case.attachments)
+    assert not r.converged and r.metrics["stop_reason"] == "max_outer"
+
+
+def test_edge_rule_keeps_a_scan_that_covers_the_skin_and_drops_one_that_extends_past_it(small):
+    """exclude_boundary=auto: points just beyond the free edge (noise on a scan that covers the skin exactly)
+    are kept; where the scan goes on far past the edge (neck, hair) the points beyond it are excluded; the
+    counts are reported."""
+    mesh, case = small
+    # points on the skin's side edges (ξ₁ = 0 of elements 0, 4, 8 and ξ₁ = 1 of 3, 7, 11: the 4 × 3 × 1 shell),
+    # 0.3 mm beyond them along ∓∂x/∂ξ₁
+    k = 14
+    t = torch.linspace(0.05, 0.95, k, dtype=torch.float64)
+    pts = []
+    for els, side in (((0, 4, 8), 0.0), ((3, 7, 11), 1.0)):
+        for e in els:
+            xi = torch.stack([torch.full((k,), side, dtype=torch.float64), t, torch.ones(k, dtype=torch.float64)], -1)
+            el = torch.full((k,), e)
+            d = mesh.dx_dxi(el, xi)[..., 0]
+            d = d / d.norm(dim=-1, keepdim=True) * (1 if side else -1)
+            pts.append(mesh.evaluate(el, xi) + 0.3 * d)
+    edge = torch.cat(pts).detach()
+    n = len(edge) // 2
+    near = torch.cat([case.points, edge])
+    r = fit_surface(mesh, near, FitOptions(max_outer=1), attachments=case.attachments)
+    assert r.metrics["points_edge_kept"] >= 2 * n - 4 and r.metrics["points_edge_excluded"] == 0
+    # extend the scan far past the top and bottom edges: points up to 40 mm beyond the skin there
+    far = case.points.clone()
+    far[:, 2] = far[:, 2] * 1.6
+    r2 = fit_surface(mesh, torch.cat([near, far]), FitOptions(max_outer=1), attachments=case.attachments)
+    assert r2.metrics["points_edge_excluded"] > 100
+    assert r2.metrics["points_edge_kept"] >= 2 * n - 4  # the side edges' points are still kept
+
+
+# ----------------------------------------------------------------------------------------------- bad input
+def test_bad_input_is_a_clear_error(small):
+    mesh, case = small
+    with pytest.raises(MeshError, match="usable"):  # no point near the group
+        fit_surface(mesh, case.points + 500.0, FitOptions(cutoff=5.0))
+    beyond = case.points.clone()
+    beyond[:, 0] += 400.0  # every point beyond the skin's edge
+    with pytest.raises(MeshError, match="usable"):
+        fit_surface(mesh, beyond, FitOptions(exclude_boundary=True))
+    bad = case.points.clone()
+    bad[3, 1] = float("inf")
+    with pytest.raises(MeshError, match="not finite"):
+        fit_surface(mesh, bad)
+    folded = mesh.params.clone()
+    deep = torch.as_tensor(np.isin(mesh.param_node, mesh.groups["deep"].nodes) & (mesh.param_label == 0))
+    folded[deep] *= 1.5  # the deep surface pushed out through the skin
+    with pytest.raises(MeshError, match="inverted"):
+        fit_surface(mesh.with_params(folded), case.points)
+    for kw in ({"alpha": (-1.0, 1.0)}, {"volume_local": float("inf")}, {"tol": float("nan")}, {"noise": 0.0},
+               {"data": "plane"}, {"exclude_boundary": "maybe"}, {"preconditioner": "magic"}):
+        with pytest.raises(ValueError):
+            FitOptions(**kw)
+
+
+def test_threads_setting_is_applied_and_restored():
+    from facemorph.errors import FacemorphError
+    from facemorph.threads import AUTO_MIN_UNKNOWNS, limited, resolve
+
+    assert resolve("auto", 1000) == 1 and resolve(3) == 3 and resolve("2") == 2 and resolve(None) is None
+    assert resolve("auto", AUTO_MIN_UNKNOWNS + 1) >= 1
+    for bad in (0, -1, "many", 1.5, True):
+        with pytest.raises(FacemorphError):
+            resolve(bad)
+    before = torch.get_num_threads()
+    with limited(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
