@@ -18,10 +18,10 @@ registration:
   scale: true              # similarity: the scan is another person
   strict_names: false      # the scan has more landmarks than the model (68 vs a dozen): use the shared ones
   icp: false               # measured: ICP on the skin worsened the landmark RMS (4.6 -> 5.4 mm) for this pair
-  attach: false            # true: also pull the model's landmarks to the scan's in the fit (landmarks 4.6 ->
-                           # 0.15 mm RMS, data RMS 0.83 -> 0.93 mm: correspondence traded for closeness)
+  attach: true             # the model's landmarks pulled to the scan's in the fit (the default; fit.landmark_*)
 fit:
-  exclude_boundary: true   # points whose closest point is on the skin group's edge (hair, neck, ears) are ignored
-  max_outer: 8             # later rounds gain about 1 % each
+  exclude_boundary: auto   # points beyond the skin's edge: kept where the scan ends there, excluded where it goes
+                           # on (hair, neck, ears)
+  max_outer: 8
 transfer:
   outside: error           # every fsaverage muscle embeds inside the host

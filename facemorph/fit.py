@@ -49,8 +49,8 @@ from .objective import (
     volume_terms,
 )
 
-__all__ = ["FitOptions", "FitResult", "FitError", "fit_surface", "fit_surfaces", "projection_metrics", "free_rows",
-           "STOP_REASONS"]
+__all__ = ["FitOptions", "FitResult", "FitError", "Landmarks", "landmark_report", "fit_surface", "fit_surfaces",
+           "projection_metrics", "free_rows", "STOP_REASONS"]
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +108,9 @@ class FitOptions:
     volume_global: float = 0.0  # k of ((V − V₀)/V₀)² (× ℓ²)
     volume_local: float = 0.5  # k of ∫(J/J₀ − 1)² dV₀ / V₀ (× ℓ²; the default: pointwise incompressibility)
     attachment_weight: float = 1.0  # the attachments' share against the data (both are means)
+    landmark_radius: float = 10.0  # mm: a landmark weighs as much as the data points within this radius of it
+    landmark_loss: str = "cauchy"  # none | huber | cauchy | tukey: robust to a wrong landmark (IRLS per round)
+    landmark_scale: float = 3.0  # mm: the landmark loss's knee
     fixed: tuple[str, ...] = ()  # node groups whose parameters are held fixed
     max_outer: int = 10  # ICP rounds at most
     max_inner: int = 20  # L-BFGS iterations per ICP round
@@ -130,8 +133,9 @@ class FitOptions:
     preconditioner: str = "auto"  # auto | banded | sparse | dense | node (facemorph.precondition)
 
     def __post_init__(self) -> None:
-        for name in ("volume_global", "volume_local", "volume_smoothing", "through_thickness", "displacement", "attachment_weight",
-                     "robust_scale", "inner_tol", "tol", "decrease_tol", "edge_width", "divergence_factor"):
+        for name in ("volume_global", "volume_local", "volume_smoothing", "through_thickness", "displacement",
+                     "attachment_weight", "robust_scale", "inner_tol", "tol", "decrease_tol", "edge_width",
+                     "divergence_factor", "landmark_radius", "landmark_scale"):
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v}")
@@ -152,14 +156,72 @@ class FitOptions:
             raise ValueError(f"data must be surface or point, got {self.data!r}")
         if self.smoothing_units not in ("relative", "xi"):
             raise ValueError(f"smoothing_units must be relative or xi, got {self.smoothing_units!r}")
-        if self.robust not in ("none", "huber", "cauchy", "tukey"):
-            raise ValueError(f"robust must be none, huber, cauchy or tukey, got {self.robust!r}")
+        for name in ("robust", "landmark_loss"):
+            if getattr(self, name) not in ("none", "huber", "cauchy", "tukey"):
+                raise ValueError(f"{name} must be none, huber, cauchy or tukey, got {getattr(self, name)!r}")
+        for name in ("landmark_radius", "landmark_scale", "robust_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.exclude_boundary not in (True, False, "auto"):
             raise ValueError(f"exclude_boundary must be true, false or auto, got {self.exclude_boundary!r}")
         from .precondition import KINDS
 
         if self.preconditioner not in KINDS:
             raise ValueError(f"preconditioner must be one of {', '.join(KINDS)}, got {self.preconditioner!r}")
+
+
+@dataclass
+class Landmarks:
+    """Named material points of the model pulled to a subject's landmarks: ``elements`` ``(K,)`` and ``xi``
+    ``(K, 3)`` of the model's landmarks (material points, e.g. on the skin), ``targets`` ``(K, 3)`` the
+    subject's landmarks in the model's frame (mm), ``names`` (for reports).
+
+    In the fit each landmark weighs as much as the data within ``FitOptions.landmark_radius`` of it (the
+    count of the selected data points there; at least one point's worth), and a robust loss
+    (``landmark_loss``, knee ``landmark_scale``) lets a wrong one go.
+    """
+
+    elements: Tensor
+    xi: Tensor
+    targets: Tensor
+    names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        self.elements = torch.as_tensor(self.elements).long().reshape(-1)
+        self.xi = torch.as_tensor(self.xi, dtype=torch.float64).reshape(len(self.elements), -1)
+        self.targets = torch.as_tensor(self.targets, dtype=torch.float64).reshape(-1, 3)
+        if len(self.targets) != len(self.elements):
+            raise MeshError(f"landmarks: {len(self.elements)} material points but {len(self.targets)} targets")
+        if not bool(torch.isfinite(self.targets).all()) or not bool(torch.isfinite(self.xi).all()):
+            raise MeshError("landmarks: targets and ξ must be finite")
+        self.names = tuple(self.names) or tuple(f"landmark{i + 1}" for i in range(len(self.elements)))
+        if len(self.names) != len(self.elements):
+            raise MeshError(f"landmarks: {len(self.names)} names for {len(self.elements)} landmarks")
+
+    def __len__(self) -> int:
+        return len(self.elements)
+
+    def errors(self, mesh: HermiteMesh) -> dict[str, float]:
+        """Distance (mm) of every model landmark on ``mesh`` from its target."""
+        with torch.no_grad():
+            x = mesh.evaluate(self.elements.to(mesh.device), self.xi.to(mesh.device, mesh.dtype))
+            d = (x - self.targets.to(x)).norm(dim=-1).cpu().numpy()
+        return {n: float(v) for n, v in zip(self.names, d)}
+
+
+def landmark_report(lm: "Landmarks", before: HermiteMesh, after: HermiteMesh, weights: Tensor | None = None) -> dict:
+    """Landmark RMS and per-landmark error before and after a fit, and the landmarks the robust loss
+    turned down (weight below a tenth of the others' median)."""
+    b, a = lm.errors(before), lm.errors(after)
+    rms = lambda d: float(np.sqrt(np.mean(np.square(list(d.values()))))) if d else float("nan")  # noqa: E731
+    out = {"names": list(lm.names), "rms_before": rms(b), "rms_after": rms(a),
+           "per_landmark": {n: {"before": b[n], "after": a[n]} for n in lm.names}}
+    if weights is not None and len(weights):
+        w = weights.detach().cpu().numpy()
+        med = float(np.median(w)) if len(w) else 0.0
+        out["down_weighted"] = [n for n, v in zip(lm.names, w) if v < 0.1 * med]
+        out["weights"] = {n: float(v) for n, v in zip(lm.names, w)}
+    return out
 
 
 @dataclass
@@ -393,6 +455,8 @@ class _Problem:
     gn_reference: tuple[Tensor, Tensor, Tensor]  # reference Jacobians at the Gauss–Newton blocks' rule
     quad_blocks: Tensor | None = None  # the quadratic terms' Hessian as coupled blocks (B or 1, E, 3L, 3L)
     selected: Tensor | None = None  # (B, N) the points in use and their weights (_select), set by fit_surfaces
+    lm: tuple | None = None  # landmarks (elements (B, K), xi (B, K, 3), targets (B, K, 3), data counts (B, K))
+    normal_dir: int = 2  # the ξ direction normal to the fitted faces (the most common one)
     edge_counts: tuple | None = None  # kept / excluded points beyond the free edge (B,) each
 
     def __post_init__(self) -> None:
@@ -550,9 +614,12 @@ class _SurfaceData:
     def proj(self):
         return self.tracker.projection()
 
+    landmarks: ElementQuadratic | None = None  # the round's landmark term (_landmark_form)
+
     def __call__(self, u: Tensor) -> Tensor:
         self.tracker.update(u)
-        return self.tracker.data_term(u, self.wu) / self.wsum
+        f = self.tracker.data_term(u, self.wu) / self.wsum
+        return f if self.landmarks is None else f + self.landmarks(self.prob.ref, u)
 
 
 def _expand(prob: _Problem, data: "_SurfaceData", proj):
@@ -588,7 +655,9 @@ def _data_blocks(prob: _Problem, proj, w: Tensor, data=None) -> Tensor:
     from .objective import gauss_newton_blocks
 
     H = gauss_newton_blocks(prob.ref, proj.elements, proj.xi, _projector_vectors(proj), w, prob.live)
-    return H * (2 / w.sum(-1).clamp_min(1e-300))[:, None, None, None]
+    H = H * (2 / w.sum(-1).clamp_min(1e-300))[:, None, None, None]
+    lm = getattr(data, "landmarks", None)
+    return H if lm is None else H + 2 * lm.coupled_hessian()
 
 
 def _data_form(prob: _Problem, proj, w: Tensor) -> ElementQuadratic:
@@ -640,6 +709,7 @@ class _Round:
     proj: object
     w: Tensor
     metrics: list[dict]
+    lm_weights: Tensor | None = None  # (B, K) the landmarks' weights in the round that starts here
 
 
 def _measure(prob: _Problem, u: Tensor, previous: _Round | None = None) -> _Round:
@@ -696,14 +766,49 @@ def _terms(prob: _Problem, state: _Round, data=None) -> dict[str, Tensor]:
         out["volume_local"] = prob.k_local * l
     if prob.attach is not None:
         out["attachment"] = prob.attach(prob.ref, u)
+    lm = getattr(data, "landmarks", None) if prob.opts.data == "surface" else None
+    if prob.lm is not None:
+        if lm is None:
+            lm = _landmark_form(prob, state)
+        out["landmarks"] = lm(prob.ref, u)
+        if prob.opts.data == "point":
+            out["data"] = out["data"] - out["landmarks"]  # the point form holds both
     return {k: v.expand(B) for k, v in out.items()}
 
 
+def _landmark_form(prob: _Problem, state: _Round) -> ElementQuadratic | None:
+    """The round's landmark term, relative to the data mean: ``Σ_k w_k ‖x(e_k, ξ_k) − t_k‖² / Σ w_data`` with
+    ``w_k`` the data points near landmark k (:class:`Landmarks`) times its robust IRLS weight at the round's
+    start. ``None`` without landmarks."""
+    if prob.lm is None:
+        return None
+    el, xi, t, count = prob.lm
+    with torch.no_grad():
+        D = prob.ref.evaluate(el, xi, [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)], params=state.u)  # (B, K, 4, 3)
+        x = D[..., 0, :]
+        # The residual's part along the skin only: the dense skin data decide where the surface is along its
+        # normal; a landmark says where an anatomical point lies on it (its normal error would bend the skin).
+        a, b_ = [i for i in range(3) if i != prob.normal_dir]
+        n = torch.linalg.cross(D[..., 1 + a, :], D[..., 1 + b_, :], dim=-1)
+        n = n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(n.dtype).tiny)
+        G = torch.eye(3, dtype=n.dtype, device=n.device) - n[..., :, None] * n[..., None, :]
+        r = ((G @ (x - t)[..., None])[..., 0]).norm(dim=-1)
+        w = count * robust_weights(r, prob.opts.landmark_loss, prob.opts.landmark_scale)
+    state.lm_weights = w
+    q = quadratic_from_points(prob.ref, el, xi, t, w, metric=G, dofs=prob.live)
+    return _per_subject_mean(q, state.w.sum(-1))
+
+
 def _data_term(prob: _Problem, state: _Round):
-    """The round's data term: the point-to-surface one (re-projected) or the point form."""
+    """The round's data term: the point-to-surface one (re-projected) or the point form; with the landmark
+    term added where there are landmarks."""
+    lm = _landmark_form(prob, state)
     if prob.opts.data == "surface":
-        return _SurfaceData(prob, state.proj, state.w)
-    return _data_form(prob, state.proj, state.w)
+        d = _SurfaceData(prob, state.proj, state.w)
+        d.landmarks = lm
+        return d
+    form = _data_form(prob, state.proj, state.w)
+    return form if lm is None else form + lm
 
 
 # ---------------------------------------------------------------------------------------------- drivers
@@ -715,6 +820,7 @@ def fit_surface(
     weights: Tensor | None = None,
     normals: Tensor | None = None,
     attachments: tuple[Tensor, Tensor, Tensor] | None = None,
+    landmarks: Landmarks | None = None,
     truth: Callable[[HermiteMesh], float] | None = None,
     callback: Callable[[dict], None] | None = None,
     initial: Tensor | None = None,
@@ -730,6 +836,9 @@ def fit_surface(
         weights: optional ``(N,)`` per-point weights (≥ 0).
         normals: optional ``(N, 3)`` data normals for the normal-compatibility test.
         attachments: optional ``(elements (A,), xi (A, 3), targets (A, 3))``: material points pulled to targets.
+        landmarks: optional :class:`Landmarks`: the model's named material points pulled to the subject's
+            landmarks, each weighing as the data near it, through a robust loss; ``metrics["landmarks"]``
+            reports their errors before and after.
         truth: optional function of the fitted mesh returning a material-point RMS error (recorded per round).
         callback: called with each history record (a dict) after every outer iteration.
         initial: optional ``(P, 3)`` parameters to start from (e.g. a checkpoint of an earlier round) while
@@ -753,6 +862,7 @@ def fit_surface(
         weights=None if weights is None else [weights],
         normals=None if normals is None else [normals],
         attachments=None if attachments is None else [attachments],
+        landmarks=None if landmarks is None else [landmarks],
         truth=None if truth is None else [truth],
         callback=None if callback is None else (lambda b, rec: callback(rec)),
         initial=None if initial is None else [initial],
@@ -773,6 +883,7 @@ def fit_surfaces(
     weights: Sequence[Tensor | None] | None = None,
     normals: Sequence[Tensor | None] | None = None,
     attachments: Sequence[tuple[Tensor, Tensor, Tensor] | None] | None = None,
+    landmarks: Sequence[Landmarks | None] | None = None,
     truth: Sequence[Callable[[HermiteMesh], float] | None] | None = None,
     callback: Callable[[int, dict], None] | None = None,
     initial: Sequence[Tensor | None] | None = None,
@@ -808,11 +919,41 @@ def fit_surfaces(
     opts = options or FitOptions()
     n_unknowns = 3 * len(free_rows(mesh, opts.fixed)) if opts.fixed else 3 * mesh.n_params
     with limited(resolve(threads, n_unknowns)):
-        return _fit_surfaces(mesh, points, opts, weights, normals, attachments, truth, callback, initial, device,
-                             dtype)
+        return _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, truth, callback, initial,
+                             device, dtype)
 
 
-def _fit_surfaces(mesh, points, opts, weights, normals, attachments, truth, callback, initial, device, dtype):
+def _landmark_tensors(prob: _Problem, landmarks, p_ref) -> tuple | None:
+    """The subjects' landmarks padded to ``(B, K)`` with the data counts that weigh them (0 on padding)."""
+    if landmarks is None or all(lm is None or len(lm) == 0 for lm in landmarks):
+        return None
+    B = prob.B
+    if len(landmarks) != B:
+        raise MeshError(f"landmarks: {len(landmarks)} entries for {B} subjects")
+    dev, dt = prob.ref.device, prob.ref.dtype
+    K = max(len(lm) for lm in landmarks if lm is not None)
+    el = torch.zeros(B, K, dtype=torch.long, device=dev)
+    xi = torch.full((B, K, 3), 0.5, dtype=dt, device=dev)
+    t = torch.zeros(B, K, 3, dtype=dt, device=dev)
+    count = torch.zeros(B, K, dtype=dt, device=dev)
+    r = prob.opts.landmark_radius
+    for b, lm in enumerate(landmarks):
+        if lm is None or len(lm) == 0:
+            continue
+        if int(lm.elements.max()) >= prob.ref.n_elements or int(lm.elements.min()) < 0:
+            raise MeshError(f"landmarks: element indices out of range [0, {prob.ref.n_elements})")
+        k = len(lm)
+        el[b, :k] = lm.elements.to(dev)
+        xi[b, :k] = lm.xi.to(dev, dt)
+        t[b, :k] = lm.targets.to(dev, dt)
+        use = prob.selected[b] > 0
+        near = (torch.cdist(t[b, :k], prob.pts[b][use]) <= r).sum(-1).to(dt)
+        count[b, :k] = near.clamp_min(1.0)
+    return el, xi, t, count
+
+
+def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, truth, callback, initial, device,
+                  dtype):
     """:func:`fit_surfaces` under its thread setting."""
     t_start = time.perf_counter()
     prob, u_start = _prepare(mesh, points, opts, weights, normals, attachments, initial, device, dtype)
@@ -832,6 +973,9 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, truth, call
         p_ref = project_to_faces(prob.ref, prob.pts, faces=prob.faces, resolution=opts.resolution)
     prob.selected, kept, excl = _select(p_ref, opts, prob.base_w, prob.normals)
     prob.edge_counts = (kept, excl)
+    landmarks = None if landmarks is None else list(landmarks)
+    prob.lm = _landmark_tensors(prob, landmarks, p_ref)
+    prob.normal_dir = int(np.bincount((prob.faces[:, 1] - 1) // 2, minlength=3).argmax())
     first = _Round(u0.expand(B, *u0.shape), p_ref, _weights(p_ref, opts, prob.selected), [])
     first.metrics = [projection_metrics(p_ref.distance[b], first.w[b]) for b in range(B)]
     state = _measure(prob, u_start, first) if started else first
@@ -1015,5 +1159,10 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, truth, call
         if truth[b] is not None:
             metrics["material_rms_initial"] = float(truth[b](prob.ref))
             metrics["material_rms_final"] = h[-1]["material_rms"]
+        if landmarks is not None and landmarks[b] is not None and len(landmarks[b]):
+            k = len(landmarks[b])
+            lw = None if state.lm_weights is None else state.lm_weights[b, :k]
+            start = prob.ref.with_params(u_start[b])
+            metrics["landmarks"] = landmark_report(landmarks[b], start, prob.ref.with_params(state.u[b]), lw)
         results[b] = FitResult(prob.ref.with_params(state.u[b].clone()), metrics, h, opts)
     return results  # type: ignore[return-value]

@@ -221,6 +221,7 @@ class Inputs:
     points: Tensor  # (N, 3) float64 mm, in the model's frame
     normals: Tensor | None
     attachments: tuple[Tensor, Tensor, Tensor] | None
+    landmarks: Any | None  # facemorph.fit.Landmarks: the model's landmarks pulled to the scan's, or None
     truth: Truth | None
     transform: Any | None  # facemorph.registration.Transform (scan -> model) or None
     muscle_data: dict[str, np.ndarray]  # {muscle: (K, 3)} segmented muscle data in the model's frame
@@ -325,9 +326,7 @@ def _real_scan(cfg: RunConfig, model: _Model):
         log.info("registered the scan: %r", transform)
     elif r.enabled:
         log.info("no scan landmarks and no transform: the scan is taken to be in the model's frame")
-    attachments = None
-    if r.attach and lms:
-        attachments = _landmark_attachments(cfg, model, lms, transform)
+    landmarks = _landmarks(cfg, model, lms, transform) if (r.attach and lms) else None
     if transform is not None:
         scan = transform.apply_scan(scan)
     pts, nrm = scan.points, (scan.normals if s.normals else None)
@@ -336,29 +335,37 @@ def _real_scan(cfg: RunConfig, model: _Model):
         pts, nrm = pts[keep], (None if nrm is None else nrm[keep])
     points = torch.as_tensor(np.ascontiguousarray(pts), dtype=torch.float64)
     normals = None if nrm is None else torch.as_tensor(np.ascontiguousarray(nrm), dtype=torch.float64)
-    return points, normals, attachments, None, desc, transform
+    return points, normals, landmarks, None, desc, transform
 
 
-def _landmark_attachments(cfg: RunConfig, model: _Model, scan_lms: dict, transform) -> tuple[Tensor, Tensor, Tensor]:
-    """Attachment points for ``registration.attach``: each landmark the model and the scan share becomes the
-    skin material point closest to the model's landmark, pulled to the scan's landmark in the model frame."""
+def _landmarks(cfg: RunConfig, model: _Model, scan_lms: dict, transform):
+    """The landmark term of a run (``registration.attach``, on by default): every landmark the model and
+    the scan share, less those the registration rejected, becomes the skin material point closest to the
+    model's landmark, pulled to the scan's landmark in the model frame (:class:`facemorph.fit.Landmarks`)."""
+    from .fit import Landmarks
     from .io.landmarks import read_name_map
     from .projection import project_to_faces
 
     mapping = read_name_map(cfg.registration.map) if cfg.registration.map else {}
     scan_by_model = {mapping.get(k, k): np.asarray(v, dtype=np.float64) for k, v in scan_lms.items()}
     model_lms = _model_landmarks(cfg, model)
-    names = [n for n in model_lms if n in scan_by_model and np.isfinite(scan_by_model[n]).all()]
-    if not names:
+    rejected = set(getattr(transform, "rejected", ()) or ())
+    shared = [n for n in model_lms if n in scan_by_model and np.isfinite(scan_by_model[n]).all()]
+    names = [n for n in shared if n not in rejected]
+    if not shared:
         raise ConfigError(f"{cfg.where('registration.attach')}: registration.attach: the scan and the model share no "
                           f"landmark name (model: {sorted(model_lms)[:8]}..., scan: {sorted(scan_by_model)[:8]}...)")
+    if not names:
+        log.warning("every shared landmark was rejected by the registration: the fit uses none")
+        return None
     at = np.stack([scan_by_model[n] for n in names])
     if transform is not None:
         at = np.asarray(transform.apply(at), dtype=np.float64)
     mp = torch.as_tensor(np.stack([model_lms[n] for n in names]), dtype=torch.float64)
     proj = project_to_faces(model.host, mp, group=cfg.fit.group)
-    log.info("attaching %d landmarks: %s", len(names), ", ".join(names))
-    return proj.elements, proj.xi, torch.as_tensor(at, dtype=torch.float64)
+    log.info("landmarks in the fit (%d): %s%s", len(names), ", ".join(names),
+             f"; rejected by the registration: {', '.join(sorted(rejected & set(shared)))}" if rejected & set(shared) else "")
+    return Landmarks(proj.elements, proj.xi, torch.as_tensor(at, dtype=torch.float64), tuple(names))
 
 
 def _device(cfg: RunConfig) -> torch.device:
@@ -397,10 +404,12 @@ def prepare(cfg: RunConfig) -> Inputs:
             raise ConfigError(f"{cfg.where('fit.fixed')}: fit.fixed: the host has no group {name!r}; groups are "
                               f"{sorted(host.groups)}")
     transform = None
+    landmarks = None
     if cfg.scan.synthetic is not None:
         points, normals, attachments, truth, desc = _synthetic(cfg, host)
     else:
-        points, normals, attachments, truth, desc, transform = _real_scan(cfg, model)
+        points, normals, landmarks, truth, desc, transform = _real_scan(cfg, model)
+        attachments = None
     unknown = sorted(set(cfg.scan.muscle_data) - set(model.muscles))
     if unknown:
         raise ConfigError(f"{cfg.where('scan.muscle_data')}: scan.muscle_data names muscles the model lacks: "
@@ -410,8 +419,8 @@ def prepare(cfg: RunConfig) -> Inputs:
         pts, _ = read_points(p)
         muscle_data[k] = transform.apply_points(pts) if transform is not None else pts
     embedded = embed_many(host, model.muscles, outside=cfg.transfer.outside) if model.muscles else None
-    return Inputs(host, model.muscles, points, normals, attachments, truth, transform, muscle_data, embedded, device,
-                  dtype, desc, model.source)
+    return Inputs(host, model.muscles, points, normals, attachments, landmarks, truth, transform, muscle_data, embedded,
+                  device, dtype, desc, model.source)
 
 
 # ------------------------------------------------------------------------------------------------ results
@@ -683,6 +692,7 @@ def _rounds(runs: Sequence[_Run], callback: Callable[[int, dict], None] | None) 
         out = fit_surfaces(
             ref, [runs[i].inp.points for i in act], one,
             normals=[runs[i].inp.normals for i in act], attachments=[runs[i].inp.attachments for i in act],
+            landmarks=[runs[i].inp.landmarks for i in act],
             truth=[truths[i] for i in act], callback=lambda b, rec: recs[b].append(rec),
             initial=[runs[i].params for i in act], device=runs[act[0]].inp.device, dtype=runs[act[0]].inp.dtype,
             threads=runs[0].cfg.threads,
@@ -825,10 +835,26 @@ def _metrics(cfg: RunConfig, inp: Inputs, fitted: HermiteMesh, moved: dict, hist
             "scale": inp.transform.scale, "angle_deg": inp.transform.angle_deg,
             "landmark_rms": inp.transform.landmark_rms, "rejected": list(inp.transform.rejected),
         },
+        "landmarks": _landmark_metrics(inp, fitted),
         "transfer": {"method": cfg.transfer.method, "outside": cfg.transfer.outside},
         "resumed_from_round": resumed_from,
         "time_s": t_run,
     }
+
+
+def _landmark_metrics(inp: Inputs, fitted: HermiteMesh) -> dict | None:
+    """Correspondence: the model's landmarks on the reference host (after registration) and on the customized
+    one, against the scan's landmarks in the model frame; which were used and which the registration
+    rejected (the rejected ones are measured too, and left out of ``rms_*``)."""
+    if inp.landmarks is None and inp.transform is None:
+        return None
+    from .fit import landmark_report
+
+    out: dict[str, Any] = {"used": [], "rejected": list(getattr(inp.transform, "rejected", ()) or ())}
+    if inp.landmarks is not None:
+        out.update(landmark_report(inp.landmarks, inp.host, fitted))
+        out["used"] = list(inp.landmarks.names)
+    return out
 
 
 def _displacement(ref: HermiteMesh, new: HermiteMesh, magnitude: bool = False) -> Callable[[Tensor, Tensor], Tensor]:

@@ -171,7 +171,7 @@ class RegistrationConfig:
     model_landmarks: str = "auto"
     transform: str | None = None
     map: str | None = None
-    attach: bool = False  # also pull the model's landmarks (as skin material points) to the registered scan's
+    attach: bool = True  # pull the model's landmarks (skin material points) to the registered scan's in the fit
     options: RegistrationOptions = RegistrationOptions()
 
 
