@@ -171,20 +171,82 @@ def _cmd_register(args) -> int:
     return 0
 
 
+def _fit_surface_landmarks(args, mesh, group: str, data_markers: dict):
+    """The landmarks of ``facemorph fit-surface``: the scan's (``--landmarks`` FILE, else the markers of an EX
+    data-point file) matched by name to the model's (``--model-landmarks`` FILE, projected onto the group,
+    else the model's EX markers, material points as they are). None when either side has none."""
+    import numpy as np
+    import torch
+
+    from .fit import Landmarks
+    from .io.landmarks import read_landmarks, read_model_landmarks
+    from .projection import project_to_faces
+
+    scan = read_landmarks(args.landmarks) if args.landmarks else dict(data_markers)
+    if not scan:
+        return None
+    src = args.landmarks or args.points
+    if args.model_landmarks:
+        model = read_model_landmarks(args.model_landmarks, mesh=mesh)
+        mat = None
+    elif mesh.markers:
+        model = None
+        mat = {m.name: (m.element, np.asarray(m.xi, dtype=np.float64)) for m in mesh.markers}
+    else:
+        log.warning("%s: %d landmarks, but the model has no markers (and no --model-landmarks): not used", src, len(scan))
+        return None
+    known = set(model or mat)
+    names = [n for n in scan if n in known]
+    unmatched = [n for n in scan if n not in known]
+    if not names:
+        raise FileFormatError(src, None, f"none of its {len(scan)} landmark names ({', '.join(list(scan)[:8])}) match the "
+                                         f"model's ({', '.join(sorted(known)[:8])})")
+    if unmatched:
+        log.warning("%s: landmarks without a model counterpart, left out: %s", src, ", ".join(unmatched))
+    targets = torch.as_tensor(np.stack([scan[n] for n in names]), dtype=torch.float64)
+    if mat is not None:
+        el = torch.as_tensor([mat[n][0] for n in names])
+        xi = torch.as_tensor(np.stack([mat[n][1] for n in names]), dtype=torch.float64)
+    else:
+        pr = project_to_faces(mesh, torch.as_tensor(np.stack([model[n] for n in names]), dtype=torch.float64),
+                              group=group)
+        el, xi = pr.elements, pr.xi
+    return Landmarks(el, xi, targets, tuple(names))
+
+
+def _read_fit_points(path: str):
+    """Points, normals and named markers of a fit-surface data file (an EX data-point file, or any point file)."""
+    from .io import EX_SUFFIXES
+    from .io.points import read_points
+
+    if Path(path).suffix.lower() in EX_SUFFIXES:
+        from .io.exformat import read_datapoints
+
+        d = read_datapoints(path)
+        if len(d.points) == 0:
+            raise FileFormatError(path, None, "the data file holds markers only, no data points to fit")
+        return d.points, None, d.markers
+    pts, normals = read_points(path)
+    return pts, normals, {}
+
+
 def _cmd_fit_surface(args) -> int:
     """``facemorph fit-surface``: fit a mesh's face group to points, write the fitted mesh."""
     import torch
 
     from .config import apply_overrides, parse_overrides
     from .fit import FitOptions, fit_surface
-    from .io.points import read_points
+    from .threads import resolve
 
     overrides = parse_overrides(args.overrides)
     if args.group is not None:
         overrides["group"] = args.group
     options = apply_overrides(FitOptions(), overrides)
+    resolve(args.threads)  # a bad --threads is an error before any work
+    _check_output(args.output)
     mesh = _read(args.mesh, args.field)
-    pts, normals = read_points(args.points)
+    pts, normals, markers = _read_fit_points(args.points)
+    landmarks = _fit_surface_landmarks(args, mesh, options.group, markers)
     bar = None
     if not args.quiet and sys.stderr.isatty():
         from tqdm import tqdm
@@ -200,7 +262,7 @@ def _cmd_fit_surface(args) -> int:
     try:
         result = fit_surface(
             mesh, torch.as_tensor(pts), options, normals=None if normals is None else torch.as_tensor(normals),
-            callback=progress, threads=args.threads,
+            landmarks=landmarks, callback=progress, threads=args.threads,
         )
     finally:
         if bar is not None:
@@ -210,12 +272,33 @@ def _cmd_fit_surface(args) -> int:
     if args.json:
         print(json.dumps(json_safe({"output": str(out), **m}), allow_nan=False))
     else:
+        lm = m.get("landmarks")
         print(
             f"wrote {out}: data RMS {m['rms_initial']:.4g} -> {m['rms_final']:.4g} mm (max {m['max_final']:.4g}), "
             f"volume change {m['volume_change_percent']:+.4f} %, min det J {m['min_jacobian']:.4g}, "
-            f"{m['iterations']} rounds, {m['time_s']:.2f} s"
+            f"{m['iterations']} rounds ({'converged: ' + m['stop_reason'] if m['converged'] else 'not converged'}), "
+            f"{m['time_s']:.2f} s"
+            + (f"; landmarks {lm['rms_before']:.3g} -> {lm['rms_after']:.3g} mm RMS ({len(lm['names'])})" if lm else "")
         )
     return 0
+
+
+def _check_output(path: str) -> None:
+    """An output path facemorph can write (checked before any work): a known suffix, not a directory, its
+    folder not a file."""
+    from .io.meshes import EXPORT_FORMATS
+
+    p = Path(path)
+    if p.is_dir():
+        raise FacemorphError(f"{p}: is a directory; give a file name for the output")
+    if p.suffix.lower() not in _EX_OUT + tuple(EXPORT_FORMATS):
+        raise FacemorphError(f"{p}: unsupported output format {p.suffix or '(none)'!r}; use one of "
+                             f"{', '.join(_EX_OUT + tuple(EXPORT_FORMATS))}")
+    for parent in p.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise FacemorphError(f"{p}: {parent} is a file, not a folder")
+            break
 
 
 def _cmd_fit(args) -> int:
@@ -391,13 +474,19 @@ def build_parser() -> argparse.ArgumentParser:
                        "facemorph.fit.FitOptions as key=value (e.g. volume_local=100 max_outer=10 cutoff=5). "
                        "Exit codes: 0 done, 2 bad input, 3 the fit failed (diverged or inverted elements).")
     q.add_argument("mesh", help="mesh file (.exf)")
-    q.add_argument("points", help="data points (.npy, .csv, .ply, .xyz, ...)")
+    q.add_argument("points", help="data points (.npy, .csv, .ply, .xyz, ..., or a Zinc EX data-point file with markers)")
     q.add_argument("overrides", nargs="*", metavar="key=value", help="FitOptions overrides")
     q.add_argument("--group", default=None, help="face group to fit (default: skin)")
     q.add_argument("-o", "--output", required=True, help="fitted mesh (.exf, or a convert output format)")
     q.add_argument("--field", default="coordinates", help="coordinate field (default: coordinates)")
     q.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     q.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    q.add_argument("--landmarks", default=None, metavar="FILE",
+                   help="the scan's landmarks in the mesh's frame (.csv .json .pp .ljson); default: the markers of an "
+                        "EX data-point file")
+    q.add_argument("--model-landmarks", default=None, metavar="FILE",
+                   help="the model's landmarks (positions, projected onto the group; or element_id,xi rows); "
+                        "default: the mesh's EX markers")
     q.add_argument("--threads", default="auto", metavar="N|auto",
                    help="torch and BLAS threads (default auto: 1 unless the problem is large and cores are free)")
     q.set_defaults(func=_cmd_fit_surface)

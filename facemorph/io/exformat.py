@@ -35,7 +35,7 @@ import os
 import re
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -45,7 +45,7 @@ from ..errors import FileFormatError, MeshError
 from ..mesh import HermiteMesh, Marker, MeshGroup
 from .atomic import atomic_write_text
 
-__all__ = ["read_ex", "write_ex"]
+__all__ = ["read_ex", "write_ex", "read_datapoints", "DataPoints", "write_datapoints"]
 
 log = logging.getLogger(__name__)
 
@@ -1269,6 +1269,79 @@ def read_ex(path: str | os.PathLike, field: str = "coordinates", elem_path: str 
     return _build(regions, field, str(files[-1] if len(files) > 1 else p))
 
 
+class DataPoints(NamedTuple):
+    """An EX data-point file (scaffoldfitter's input): the points, their named markers and groups."""
+
+    points: np.ndarray  # (N, 3) the data points that are not markers (mm)
+    ids: np.ndarray  # (N,) their identifiers
+    markers: dict  # {marker_name: (3,)} the named marker points
+    groups: dict  # {group name: indices into points} (the marker group left out)
+    field: str  # the coordinate field read
+
+
+#: Coordinate fields of data points, in the order tried when none is named.
+DATA_FIELDS = ("data_coordinates", "marker_data_coordinates", "coordinates")
+
+
+def _real3(n: _Node, field: str) -> list[float] | None:
+    if field not in n.fields:
+        return None
+    lay, vals = n.fields[field]
+    if len(vals) != 3 or not all(isinstance(v, np.ndarray) for v in vals):
+        raise FileFormatError(n.file, n.line, f"data point {n.id}: field {field!r} must be real with 3 components")
+    return [float(v[lay[c].index((0, 1))]) if (0, 1) in lay[c] else 0.0 for c, v in enumerate(vals)]
+
+
+def read_datapoints(path: str | os.PathLike, field: str | None = None) -> DataPoints:
+    """Read the ``datapoints`` of a Zinc EX file: scaffoldfitter's data files (``Fitter(model.exf, data.exf)``),
+    whose coordinate field is ``data_coordinates`` (or ``marker_data_coordinates`` for markers), whose named
+    markers carry a string field ``marker_name`` (in a ``marker`` group), and whose other groups name data
+    subsets. ``field`` names the coordinate field (default: the first of :data:`DATA_FIELDS` present).
+
+    Raises:
+        FileFormatError: no data points with 3-component coordinates, two markers of one name, or malformed
+            content (file and line named).
+    """
+    p = Path(path)
+    regions: dict[str, _Region] = {}
+    text = p.read_text(encoding="utf-8", errors="replace")
+    if not text.strip():
+        raise FileFormatError(p, 1, "empty file (truncated?)")
+    _Parser(str(p), text, regions).parse()
+    nodes = [n for reg in regions.values() for n in reg.nodesets.get("datapoints", {}).values()]
+    if not nodes:
+        raise FileFormatError(p, None, "no data points (no '!#nodeset datapoints' section with nodes)")
+    present = {f for n in nodes for f in n.fields}
+    fields = [field] if field else [f for f in DATA_FIELDS if f in present]
+    if not fields:
+        raise FileFormatError(p, None, f"data points without a coordinate field: expected one of {', '.join(DATA_FIELDS)}, "
+                                       f"found {', '.join(sorted(present)) or 'none'}")
+    pts, ids, markers, where = [], [], {}, {}
+    for n in nodes:
+        xyz = next((v for v in (_real3(n, f) for f in fields + [f for f in DATA_FIELDS if f in n.fields]) if v is not None), None)
+        if xyz is None:
+            raise FileFormatError(n.file, n.line, f"data point {n.id} has none of the coordinate fields {', '.join(fields)}")
+        if "marker_name" in n.fields:
+            name = str(n.fields["marker_name"][1][0]).strip()
+            if name in markers:
+                raise FileFormatError(n.file, n.line, f"two markers named {name!r} (data points {where[name]} and {n.id})")
+            markers[name], where[name] = np.asarray(xyz, dtype=np.float64), n.id
+        else:
+            pts.append(xyz)
+            ids.append(n.id)
+    pos = {i: k for k, i in enumerate(ids)}
+    groups = {}
+    for reg in regions.values():
+        for g in reg.groups.values():
+            members = [pos[i] for i in g.nodes.get("datapoints", []) if i in pos]
+            if members and g.name != "marker":
+                groups[g.name] = np.asarray(sorted(set(members)), dtype=np.int64)
+    P = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+    if not np.isfinite(P).all() or not all(np.isfinite(v).all() for v in markers.values()):
+        raise FileFormatError(p, None, "data point coordinates must be finite (NaN or inf found)")
+    return DataPoints(P, np.asarray(ids, dtype=np.int64), markers, groups, fields[0])
+
+
 # ====================================================================== writer
 def _fmt(values: Iterable[float]) -> str:
     """Shortest round-trip decimal forms (``repr``), so reading back is exact."""
@@ -1497,6 +1570,44 @@ def write_ex(mesh: HermiteMesh, path: str | os.PathLike, field: str = "coordinat
                       _ranges(mesh.element_ids[np.asarray(els, np.int64)])]
 
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def write_datapoints(path: str | os.PathLike, points, markers=None, groups=None, field: str = "data_coordinates",
+                     region: str | None = None) -> Path:
+    """Write points (and named markers) as a Zinc EX data-point file, as scaffoldfitter reads them: the
+    ``datapoints`` nodeset with a 3-component coordinate field ``field``, markers as data points with a
+    string field ``marker_name`` in a ``marker`` group, and ``groups`` ``{name: indices into points}`` (e.g.
+    the fitted face group's name, which scaffoldfitter projects onto the model's group of the same name).
+    Written atomically; :func:`read_datapoints` and cmlibs-zinc read it back."""
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    mk = {str(k): np.asarray(v, dtype=np.float64).reshape(3) for k, v in dict(markers or {}).items()}
+    if not np.isfinite(P).all() or not all(np.isfinite(v).all() for v in mk.values()):
+        raise MeshError("data points contain NaN or infinity")
+    lines = ["EX Version: 3", f"Region: {region or '/'}", "!#nodeset datapoints",
+             "Define node template: datapoint", "Shape. Dimension=0", "#Fields=1",
+             f"1) {field}, coordinate, rectangular cartesian, real, #Components=3"]
+    lines += [f" {c}. #Values=1 (value)" for c in "xyz"]
+    lines.append("Node template: datapoint")
+    for i, p in enumerate(P, 1):
+        lines += [f"Node: {i}", " " + _fmt(p)]
+    marker_ids = []
+    if mk:
+        lines += ["Define node template: marker", "Shape. Dimension=0", "#Fields=2",
+                  f"1) {field}, coordinate, rectangular cartesian, real, #Components=3"]
+        lines += [f" {c}. #Values=1 (value)" for c in "xyz"]
+        lines += ["2) marker_name, field, string, #Components=1", " 1. #Values=1 (value)", "Node template: marker"]
+        for j, (name, v) in enumerate(mk.items()):
+            nid = len(P) + 1 + j
+            marker_ids.append(nid)
+            lines += [f"Node: {nid}", " " + _fmt(v), f" {_quote(name)}"]
+    for name, idx in dict(groups or {}).items():
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        if len(idx):
+            lines += [f"Group name: {name}", "!#nodeset datapoints", "Node group:", _ranges((idx + 1).tolist())]
+    if marker_ids:
+        lines += ["Group name: marker", "!#nodeset datapoints", "Node group:", _ranges(marker_ids)]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return Path(path)
 
 
 def _element_template_lines(
