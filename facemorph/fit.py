@@ -36,7 +36,7 @@ import torch
 from torch import Tensor
 
 from .errors import FacemorphError, MeshError
-from .mesh import HermiteMesh, gauss_dx_dxi
+from .mesh import HermiteMesh, det3, gauss_dx_dxi
 from .objective import (
     ElementQuadratic,
     length_scale,
@@ -458,10 +458,19 @@ class _Problem:
     lm: tuple | None = None  # landmarks (elements (B, K), xi (B, K, 3), targets (B, K, 3), data counts (B, K))
     normal_dir: int = 2  # the ξ direction normal to the fitted faces (the most common one)
     edge_counts: tuple | None = None  # kept / excluded points beyond the free edge (B,) each
+    check_dB: Tensor | None = None  # (S, 3, L) first-derivative basis at the inverted-element check's grid
+    check_J0: Tensor | None = None  # (E, S) the reference's det J there
 
     def __post_init__(self) -> None:
         H = self.quad.coupled_hessian() * (2 * self.quad.scale)
         self.quad_blocks = H if H.dim() == 4 else H[None]
+        from . import hermite
+
+        grid = self.ref.sample_grid(self.opts.check_samples)
+        dB = hermite.tensor_basis(self.ref.basis, grid, [(1, 0, 0), (0, 1, 0), (0, 0, 1)])
+        self.check_dB = dB if self.live is None else dB.index_select(-1, self.live)
+        with torch.no_grad():
+            self.check_J0 = det3(gauss_dx_dxi(self.check_dB, self.ref.element_dofs(self.u0, self.live)))
 
     @property
     def B(self) -> int:
@@ -480,12 +489,19 @@ class _Problem:
         return u[:, self.free].reshape(u.shape[0], -1)
 
     def volume(self, u: Tensor, with_min: bool = False):
-        """The volume terms' weighted sum ``(B,)`` (and the smallest J/J₀ at the Gauss points), or None."""
+        """The volume terms' weighted sum ``(B,)``, or None without volume terms; with ``with_min`` also the
+        smallest J/J₀ over the Gauss points and the inverted-element check's sample grid ``(B,)`` (detached):
+        the line search's feasibility measure, so that no step folds an element between the Gauss points."""
         if not (self.k_local or self.k_global):
-            return (None, None) if with_min else None
+            return (None, None) if with_min else None  # no volume term: nothing holds folds off anyway
         g, l, rmin = volume_terms(self.ref, u, self.J0, self.gw, self.V0, with_min=True, dofs=self.live)
         f = self.k_global * g + self.k_local * l
-        return (f, rmin) if with_min else f
+        if not with_min:
+            return f
+        with torch.no_grad():
+            Jc = det3(gauss_dx_dxi(self.check_dB, self.ref.element_dofs(u.detach(), self.live)))  # (B, E, S)
+            rc = (Jc / self.check_J0).flatten(-2).amin(-1)
+        return f, torch.minimum(rmin, rc)
 
 
 def _prepare(mesh, points, opts, weights, normals, attachments, initial, device, dtype) -> tuple[_Problem, Tensor]:

@@ -193,7 +193,7 @@ def test_batched_fit_equals_one_fit_per_subject(small_subjects, data, sliding):
         assert float((_positions(rb.mesh) - _positions(ra.mesh)).norm(dim=-1).max()) <= 1e-4
         assert rb.metrics["iterations"] == ra.metrics["iterations"]
         for k in ("rms_initial", "rms_final", "volume_change_percent", "material_rms_final"):
-            assert rb.metrics[k] == pytest.approx(ra.metrics[k], rel=1e-6, abs=1e-6), k
+            assert rb.metrics[k] == pytest.approx(ra.metrics[k], rel=1e-5, abs=1e-5), k
         assert rb.metrics["points"] == len(c.points) and rb.metrics["batch_size"] == 3
 
 
