@@ -669,6 +669,10 @@ class RegistrationOptions:
         threshold: fixed rejection threshold (default: 2.5 σ of the best minimal subset, at least
             ``min_threshold``).
         min_threshold, max_hypotheses, seed, collinear_tol: see :func:`robust_umeyama`.
+        spread_tol: the landmarks kept must spread off a line by this fraction of their extent (the ratio of
+            the second to the first singular value of their centred positions) for the similarity to be
+            well fixed; below it (four eye corners, once the nose and mouth are rejected) the landmark fit is
+            refined by ICP on the surface when a model and scan points are given, else refused.
         strict_names: a scan landmark that the model lacks is an error (else it is left out).
         icp: refine by ICP when a model surface is given.
         icp_max_distance, icp_kernel, icp_kernel_k, icp_max_iterations: see :func:`icp`.
@@ -684,6 +688,7 @@ class RegistrationOptions:
     max_hypotheses: int = 20000
     seed: int = 0
     collinear_tol: float = 1e-3
+    spread_tol: float = 0.15
     strict_names: bool = True
     icp: bool = True
     icp_max_distance: float = 5.0
@@ -751,6 +756,19 @@ def register(
     rejected = tuple(k for k, i in zip(names, inl) if not i)
     if rejected:
         log.info("rejected landmarks (beyond %.3g mm): %s", thr, ", ".join(rejected))
+    kept = np.asarray(dst)[np.asarray(inl, dtype=bool)]
+    sv = np.linalg.svd(kept - kept.mean(0), compute_uv=False) if len(kept) >= 2 else np.zeros(3)
+    spread = float(sv[1] / sv[0]) if len(sv) > 1 and sv[0] > 0 else 0.0
+    force_icp = False
+    if spread < o.spread_tol:
+        kept_names = [k for k, i in zip(names, inl) if i]
+        what = (f"the {len(kept_names)} landmarks kept ({', '.join(kept_names)}) lie nearly on a line (spread "
+                f"{spread:.3g} < spread_tol {o.spread_tol:g}{'; rejected: ' + ', '.join(rejected) if rejected else ''})")
+        if model is None or scan is None:
+            raise LandmarkError(f"{what}: they do not fix a similarity; add landmarks off that line (nose tip, "
+                                "mouth corners, chin) or register by ICP with a model surface", kept_names)
+        log.warning("%s: refining the registration by ICP on the surface", what)
+        force_icp = True
 
     def lm_stats(T: Transform):
         r = np.linalg.norm(T.apply_points(src) - dst, axis=1)
@@ -770,7 +788,7 @@ def register(
     fitness = rmse = None
     if o.icp and model is not None and scan is None:
         log.info("no scan points given: ICP skipped")
-    if o.icp and model is not None and scan is not None:
+    if (o.icp or force_icp) and model is not None and scan is not None:
         pts, nrm = model_surface(model, o.surface_group, o.surface_resolution)
         source = _points_of(scan)
         if target_mask is not None:
@@ -820,5 +838,5 @@ def register(
         threshold=thr,
         icp_fitness=fitness,
         icp_rmse=rmse,
-        stages=stages,
+        stages={**stages, "spread": spread, "icp_forced": force_icp},
     )
