@@ -1568,6 +1568,13 @@ def flatten_metrics(m: Mapping) -> dict[str, Any]:
         for k, v in reg.items():
             if _scalar(v) and not isinstance(v, str):
                 row[f"registration.{k}"] = v
+    lm = m.get("landmarks")
+    if isinstance(lm, Mapping):
+        row["landmarks.rms_before_fit"] = lm.get("rms_before")
+        row["landmarks.rms_after_fit"] = lm.get("rms_after")
+        row["landmarks.used"] = len(lm.get("used") or [])
+        row["landmarks.rejected"] = ";".join(lm.get("rejected") or [])
+        row["landmarks.down_weighted"] = ";".join(lm.get("down_weighted") or [])
     return row
 
 

@@ -10,10 +10,13 @@ directory (default ``runs/<name>-<YYYYmmdd-HHMMSS>``)::
     metrics.jsonl          one JSON line per ICP round (the fit's history record, plus run-level fields)
     checkpoint.pt          after every round (atomic): host parameters, round, history, convergence
     scan_points.npy        the data points in the model's frame (after registration); transform.json if any
+    scan_registered.exf    the same as a Zinc data-point file (points in the fitted group, landmarks as named
+                           markers) and scan_registered.ply: to overlay scan and fit in cmgui/Zinc or ParaView
     reference/             the reference host and muscles (EX)
     host.exf .vtu          the customized host (the .vtu with point data ``displacement``)
     host_<group>.vtp       its fitted surface, point data ``projection_error`` and ``displacement``
     muscles/<name>.*       the customized muscles (.exf .vtu .vtp; point data ``displacement``, ``error``)
+    subject/               host.exf and muscles/<name>.exf in the scan's own frame and units (registered runs)
     figures/*.png          skin_error, muscles, muscle_<name>, convergence (facemorph.vis)
     metrics.json           the paper's Table 1 (per structure) and the fit's metrics; metrics.md, the table
     DONE                   written last; a run without it (and without metrics.json) is incomplete.
@@ -230,6 +233,7 @@ class Inputs:
     dtype: torch.dtype
     scan_source: str
     model_source: str
+    scan_scale: float = 1.0  # the scan file's units in mm (Scan.scale): the subject frame's outputs use them
 
     @property
     def digest(self) -> str:
@@ -335,7 +339,7 @@ def _real_scan(cfg: RunConfig, model: _Model):
         pts, nrm = pts[keep], (None if nrm is None else nrm[keep])
     points = torch.as_tensor(np.ascontiguousarray(pts), dtype=torch.float64)
     normals = None if nrm is None else torch.as_tensor(np.ascontiguousarray(nrm), dtype=torch.float64)
-    return points, normals, landmarks, None, desc, transform
+    return points, normals, landmarks, None, desc, transform, float(getattr(scan, "scale", 1.0) or 1.0)
 
 
 def _landmarks(cfg: RunConfig, model: _Model, scan_lms: dict, transform):
@@ -405,10 +409,11 @@ def prepare(cfg: RunConfig) -> Inputs:
                               f"{sorted(host.groups)}")
     transform = None
     landmarks = None
+    scan_scale = 1.0
     if cfg.scan.synthetic is not None:
         points, normals, attachments, truth, desc = _synthetic(cfg, host)
     else:
-        points, normals, landmarks, truth, desc, transform = _real_scan(cfg, model)
+        points, normals, landmarks, truth, desc, transform, scan_scale = _real_scan(cfg, model)
         attachments = None
     unknown = sorted(set(cfg.scan.muscle_data) - set(model.muscles))
     if unknown:
@@ -420,7 +425,7 @@ def prepare(cfg: RunConfig) -> Inputs:
         muscle_data[k] = transform.apply_points(pts) if transform is not None else pts
     embedded = embed_many(host, model.muscles, outside=cfg.transfer.outside) if model.muscles else None
     return Inputs(host, model.muscles, points, normals, attachments, landmarks, truth, transform, muscle_data, embedded,
-                  device, dtype, desc, model.source)
+                  device, dtype, desc, model.source, scan_scale)
 
 
 # ------------------------------------------------------------------------------------------------ results
@@ -494,6 +499,24 @@ def _fmt(x, digits: int = 3) -> str:
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "—"
     return f"{x:.{digits}g}"
+
+
+def landmark_markdown(metrics: Mapping) -> str:
+    """The correspondence table: every landmark's distance (mm) from the scan's before and after the fit."""
+    lm = metrics.get("landmarks") or {}
+    per = lm.get("per_landmark") or {}
+    if not per:
+        return ""
+    lines = ["| landmark | after registration (mm) | after the fit (mm) |", "|---|---|---|"]
+    for name, r in per.items():
+        lines.append(f"| {name} | {_fmt(r.get('before'))} | {_fmt(r.get('after'))} |")
+    lines.append(f"| **RMS** | {_fmt(lm.get('rms_before'))} | {_fmt(lm.get('rms_after'))} |")
+    extra = []
+    if lm.get("rejected"):
+        extra.append(f"rejected by the registration (not in the fit): {', '.join(lm['rejected'])}")
+    if lm.get("down_weighted"):
+        extra.append(f"turned down by the robust loss: {', '.join(lm['down_weighted'])}")
+    return "\n".join(lines) + "\n" + "".join(f"\n{e}\n" for e in extra)
 
 
 def table_markdown(metrics: Mapping) -> str:
@@ -717,6 +740,8 @@ def _rounds(runs: Sequence[_Run], callback: Callable[[int, dict], None] | None) 
                 "volume_change_percent_round": rec.get("volume_change_percent"),
                 "volume_change_percent": 100 * (V - V0) / V0,
                 "converged": r.converged,
+                "stop_reason": res.metrics["stop_reason"] if r.converged else None,
+                "length_scale_mm": res.metrics["length_scale_mm"],
             })
             if len(act) > 1:
                 rec["batch_size"] = len(act)
@@ -930,7 +955,8 @@ def _figures(cfg: RunConfig, inp: Inputs, fitted: HermiteMesh, moved: dict, hist
     o = cfg.output
     kw = {"resolution": o.resolution, "window_size": o.window_size}
     files = [vis.skin_error_figure({"initial": inp.host, "customized": fitted}, inp.points, figdir / "skin_error.png",
-                                   group=cfg.fit.group, resolution=2 * o.resolution, window_size=o.window_size)]
+                                   group=cfg.fit.group, resolution=2 * o.resolution, window_size=o.window_size,
+                                   landmarks=inp.landmarks)]
     if inp.muscles:
         if inp.truth is not None:
             label = "error vs truth (mm)"
@@ -1032,11 +1058,57 @@ def _begin(cfg: RunConfig, run_dir, resume: bool, runlog: "_RunLog", t0: float) 
     atomic_write_text(d / "versions.json", _json(package_versions()))
     atomic_write_text(d / "metrics.jsonl", "".join(json.dumps(json_safe(h), allow_nan=False) + "\n" for h in history))
     np.save(d / "scan_points.npy", inp.points.numpy())
+    _write_registered_scan(cfg, inp, d)
     if inp.transform is not None:
         inp.transform.to_json(d / "transform.json")
     log.info("model %s: %r; %d muscles %s", inp.model_source, inp.host, len(inp.muscles), list(inp.muscles))
     log.info("data: %s, %d points", inp.scan_source, len(inp.points))
     return _Run(cfg, inp, d, fingerprint, params, history, converged, resumed_from, t0)
+
+
+def _write_registered_scan(cfg: RunConfig, inp: Inputs, d: Path) -> None:
+    """The scan as the fit sees it (the model's frame, mm), to overlay on the fit: ``scan_registered.exf`` (a
+    Zinc data-point file: the points in a group named as the fitted face group, the landmarks as named
+    markers; cmgui/Zinc and scaffoldfitter read it) and ``scan_registered.ply`` (ParaView, MeshLab)."""
+    from .io.atomic import atomic_write
+    from .io.exformat import write_datapoints
+
+    pts = inp.points.detach().cpu().double().numpy()
+    markers = {} if inp.landmarks is None else dict(zip(inp.landmarks.names, inp.landmarks.targets.numpy()))
+    write_datapoints(d / "scan_registered.exf", pts, markers, {cfg.fit.group: np.arange(len(pts))})
+    try:
+        import trimesh
+
+        cloud = trimesh.PointCloud(pts)
+        atomic_write(d / "scan_registered.ply", lambda tmp: cloud.export(tmp, file_type="ply"))
+    except ImportError:  # pragma: no cover - trimesh is a dependency
+        pass
+
+
+def _subject_frame(cfg: RunConfig, inp: Inputs, fitted: HermiteMesh, moved: dict, d: Path) -> list[Path]:
+    """The customized host and muscles in the scan's own frame and units (the inverse of the registration,
+    then mm → the scan file's units): ``subject/host.exf``, ``subject/muscles/<name>.exf``, so that a
+    subject's model lies where the subject's scan is."""
+    if inp.transform is None and inp.scan_scale == 1.0:
+        return []
+    from .io.exformat import write_ex
+    from .registration import Transform
+
+    inv = (inp.transform or Transform.identity()).inverse()
+
+    def to_subject(m: HermiteMesh) -> HermiteMesh:
+        with torch.no_grad():
+            s = inv.apply_mesh(m.with_params(m.params.detach().to(torch.float64)))
+            return s.with_params(s.params / inp.scan_scale)
+
+    out = []
+    (d / "subject" / "muscles").mkdir(parents=True, exist_ok=True)
+    write_ex(to_subject(fitted), d / "subject" / "host.exf", field=cfg.model.field)
+    out.append(d / "subject" / "host.exf")
+    for name, m in moved.items():
+        write_ex(to_subject(m), d / "subject" / "muscles" / f"{name}.exf", field=cfg.model.field)
+        out.append(d / "subject" / "muscles" / f"{name}.exf")
+    return out
 
 
 def _failed(r: _Run, exc: FitError) -> None:
@@ -1060,10 +1132,12 @@ def _finish(r: _Run) -> RunResult:
         moved = inp.embedded.transfer(fitted)
     moved = {k: v.with_params(v.params.detach()) for k, v in moved.items()}
     files = _write_outputs(cfg, inp, fitted, moved, d)
+    files += _subject_frame(cfg, inp, fitted, moved, d)
     if cfg.output.figures:
         files += _figures(cfg, inp, fitted, moved, history, d)
     metrics = _metrics(cfg, inp, fitted, moved, history, converged, r.resumed_from, time.perf_counter() - r.t0)
-    atomic_write_text(d / "metrics.md", table_markdown(metrics))
+    atomic_write_text(d / "metrics.md", table_markdown(metrics) + ("\n" + landmark_markdown(metrics)
+                                                                     if metrics.get("landmarks") else ""))
     atomic_write_text(d / "metrics.json", _json(metrics))
     atomic_write_text(d / "DONE", time.strftime("%Y-%m-%dT%H:%M:%S%z") + "\n")
     log.info("done: %d rounds%s, data RMS %.4g -> %.4g mm, volume %+.5f %%, %.1f s", len(history),

@@ -205,30 +205,51 @@ def skin_error_figure(
     window_size: Sequence[int] = (1200, 900),
     k: int = 12,
     cmap: str = "viridis",
+    landmarks=None,
 ) -> Path:
     """One panel per mesh (``{"initial": ref, "customized": fitted}``): its face group coloured by the
-    projection error of ``points`` (mm), each panel with its own colour bar and the RMS in its title."""
+    projection error of ``points`` (mm) on one colour scale shared by the panels (so before and after compare
+    by eye), the RMS in each title. With ``landmarks`` (:class:`facemorph.fit.Landmarks`) the scan's
+    landmarks are drawn as red spheres and the model's, on each panel's mesh, as white ones."""
     names = list(panels)
     w, h = int(window_size[0]), int(window_size[1])
     pv, pl = _plotter((w if len(names) == 1 else int(0.8 * w * len(names)), h), shape=(1, len(names)))
     pts = torch.as_tensor(points)
     direction = view_direction(panels[names[0]], group)
-    for i, name in enumerate(names):
+    from .projection import project_to_faces
+
+    polys, rmss = [], []
+    for name in names:
         mesh = panels[name]
         field = surface_error_field(mesh, pts, group, k)
-        poly = surface_polydata(mesh, group, resolution, {"projection_error": field})
-        from .projection import project_to_faces
-
+        polys.append(surface_polydata(mesh, group, resolution, {"projection_error": field}))
         with torch.no_grad():
             pr = project_to_faces(mesh, pts.to(mesh.params), group=group)
         d = pr.distance[~pr.on_boundary]
-        rms = float(d.pow(2).mean().sqrt()) if d.numel() else float("nan")
+        rmss.append(float(d.pow(2).mean().sqrt()) if d.numel() else float("nan"))
+    vals = np.concatenate([np.asarray(p.point_data["projection_error"]) for p in polys])
+    vals = vals[np.isfinite(vals)]
+    clim = (0.0, float(np.percentile(vals, 98)) if len(vals) else 1.0)
+    size = 0.01 * float(np.linalg.norm(np.ptp(np.asarray(polys[0].points), axis=0)))
+    for i, name in enumerate(names):
         pl.subplot(0, i)
-        pl.add_mesh(poly, scalars="projection_error", cmap=cmap, nan_color="lightgrey", smooth_shading=True,
-                    scalar_bar_args=_bar(f"{name} error (mm)"))
-        pl.add_text(f"{name}: RMS {rms:.3g} mm", font_size=12, color="black", position="upper_left")
-        _camera(pl, poly, direction)
+        pl.add_mesh(polys[i], scalars="projection_error", cmap=cmap, clim=clim, nan_color="lightgrey",
+                    smooth_shading=True, scalar_bar_args=_bar("projection error (mm)"))
+        if landmarks is not None and len(landmarks):
+            scan_lm = _np(landmarks.targets)
+            model_lm = np.stack([np.asarray(v) for v in _model_landmarks(landmarks, panels[name])])
+            pl.add_mesh(pv.PolyData(scan_lm).glyph(geom=pv.Sphere(radius=size), scale=False, orient=False), color="red")
+            pl.add_mesh(pv.PolyData(model_lm).glyph(geom=pv.Sphere(radius=size), scale=False, orient=False), color="white")
+        pl.add_text(f"{name}: RMS {rmss[i]:.3g} mm" + ("  (red: scan landmarks, white: model's)" if landmarks is not None
+                    and i == 0 else ""), font_size=12, color="black", position="upper_left")
+        _camera(pl, polys[i], direction)
     return _screenshot(pl, path)
+
+
+def _model_landmarks(landmarks, mesh: HermiteMesh) -> list[np.ndarray]:
+    with torch.no_grad():
+        x = mesh.evaluate(landmarks.elements.to(mesh.device), landmarks.xi.to(mesh.device, mesh.dtype))
+    return list(_np(x))
 
 
 @_quiet_vtk
