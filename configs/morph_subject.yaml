@@ -20,10 +20,8 @@ registration:
   strict_names: false
   icp: true
 fit:
-  volume_local: 1.0        # relaxed from 100: the volume may follow the other subject
-  volume_global: 0.0
-  alpha: [0.01, 0.01]      # more smoothing in its place
-  beta: [0.01, 0.01, 0.01]
+  volume_local: 0.02       # relaxed from the default 0.5 (weights are × the length scale², 8 mm here): the
+  volume_global: 0.0       # volume may follow the other subject
   cutoff: 10.0
   robust: huber
   max_outer: 15

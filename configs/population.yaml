@@ -18,7 +18,7 @@ run:
     icp: false                    # measured on these subjects: ICP after the landmark similarity raised the
                                   # landmark RMS (mean-face subjects 6.8 -> 9.7-16.7 mm), as for james
   fit:
-    volume_local: 30.0            # morph_subject's 1.0 inverted elements on two of the first four subjects
+    volume_local: 0.5             # the default: morph_subject's relaxed 0.02 inverted elements on two subjects
     max_outer: 8                  # (james, unrelated to fsaverage's head), 10 on one of them when the inner
                                   # solves are cut short; 30 fitted all four either way (data RMS 4.6-5.0 ->
                                   # 1.0-2.1 mm, volume change < 0.01 % in 3 rounds)

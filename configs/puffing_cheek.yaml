@@ -13,4 +13,3 @@ scan:
     attachments: 60
 fit:
   max_outer: 15
-  volume_local: 100.0

@@ -352,6 +352,9 @@ def _landmarks(cfg: RunConfig, model: _Model, scan_lms: dict, transform):
 
     mapping = read_name_map(cfg.registration.map) if cfg.registration.map else {}
     scan_by_model = {mapping.get(k, k): np.asarray(v, dtype=np.float64) for k, v in scan_lms.items()}
+    if cfg.registration.model_landmarks == "auto" and not model.landmarks and not model.host.markers:
+        log.info("the scan has landmarks but the model has none: the fit uses none")
+        return None
     model_lms = _model_landmarks(cfg, model)
     rejected = set(getattr(transform, "rejected", ()) or ())
     shared = [n for n in model_lms if n in scan_by_model and np.isfinite(scan_by_model[n]).all()]

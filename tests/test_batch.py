@@ -403,7 +403,7 @@ def test_population_config_loads_as_a_batch_config(tmp_path):
     assert bc.output == str(Path.cwd() / "runs" / "population")
     run_cfg = load_run_config(bc)  # the inline run config with its include (morph_subject.yaml, base.yaml)
     assert run_cfg.model.builtin == "fsaverage" and run_cfg.registration.enabled
-    assert run_cfg.fit.volume_local == 30.0 and run_cfg.fit.max_outer == 3 and run_cfg.fit.robust == "huber"
+    assert run_cfg.fit.volume_local == 0.5 and run_cfg.fit.max_outer == 3 and run_cfg.fit.robust == "huber"
     assert run_cfg.scan.units == "mm" and run_cfg.scan.dataset is None and not run_cfg.output.figures
 
 

@@ -310,10 +310,11 @@ def test_synthetic_scale_makes_another_subject():
 
 
 def test_registration_attach_pulls_model_landmarks_to_the_scan():
-    """registration.attach: shared landmarks become skin material points pulled to the (registered) scan's."""
+    """registration.attach: shared landmarks become skin material points pulled to the (registered) scan's;
+    those the registration rejected stay out."""
     from facemorph.builders import shell_mesh
     from facemorph.registration import Transform
-    from facemorph.run import _landmark_attachments, _Model
+    from facemorph.run import _landmarks, _Model
     from facemorph.runconfig import config_from_dict
 
     host = shell_mesh((4, 3, 1))
@@ -326,12 +327,16 @@ def test_registration_attach_pulls_model_landmarks_to_the_scan():
     T = np.eye(4)
     T[:3, 3] = [1.0, 2.0, 3.0]
     scan_lms = {**{k: v - T[:3, 3] for k, v in model_lms.items()}, "other": np.zeros(3)}
-    el, xi, targets = _landmark_attachments(cfg, model, scan_lms, Transform(torch.as_tensor(T)))
-    assert len(el) == 3
-    torch.testing.assert_close(host.evaluate(el, xi), torch.as_tensor(np.stack(list(model_lms.values()))), atol=1e-8, rtol=0)
-    torch.testing.assert_close(targets, torch.as_tensor(np.stack(list(model_lms.values()))), atol=1e-12, rtol=0)
+    lm = _landmarks(cfg, model, scan_lms, Transform(torch.as_tensor(T)))
+    assert lm.names == ("lm0", "lm7", "lm20")
+    torch.testing.assert_close(host.evaluate(lm.elements, lm.xi), torch.as_tensor(np.stack(list(model_lms.values()))),
+                               atol=1e-8, rtol=0)
+    torch.testing.assert_close(lm.targets, torch.as_tensor(np.stack(list(model_lms.values()))), atol=1e-12, rtol=0)
     with pytest.raises(ConfigError, match="share no landmark"):
-        _landmark_attachments(cfg, model, {"zz": np.zeros(3)}, None)
+        _landmarks(cfg, model, {"zz": np.zeros(3)}, None)
+    rejected = _landmarks(cfg, model, scan_lms, Transform(torch.as_tensor(T), names=("lm0", "lm7", "lm20"),
+                                                          rejected=("lm7",)))
+    assert rejected.names == ("lm0", "lm20")
 
 
 def test_run_many_fits_subjects_as_one_batch_like_separate_runs(tmp_path):
