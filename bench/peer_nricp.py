@@ -34,10 +34,11 @@ The problem
 
 The methods, each timed (wall clock and process CPU) around the one call that fits (inputs prepared before):
     *facemorph*: ``fit_surface(host, points, FitOptions(group="skin", max_outer=8, ...), normals=...,
-    attachments=...)``: ICP outer loop × L-BFGS inner loop on data + Sobolev smoothing + local volume
-    (incompressibility) + landmark attachments, torch float64, ``--threads`` (1) threads; a tiny untimed
-    warm-up fit first (torch's lazy imports on the first L-BFGS step). ``facemorph`` uses the FitOptions
-    defaults otherwise (α = β = 1e-3 mm²); ``facemorph_low_smoothing`` α = β = 1e-4.
+    landmarks=...)``: the point-to-surface data term + Sobolev smoothing + local volume (incompressibility)
+    + the landmark term (each landmark weighs as the data within 10 mm, along the skin, Cauchy loss), torch
+    float64, ``--threads`` (1) threads; a tiny untimed warm-up fit first. ``facemorph`` uses the FitOptions
+    defaults otherwise (dimensionless α = β = 0.01); ``facemorph_low_smoothing`` α = β = 1e-3;
+    ``facemorph_no_landmarks`` the skin alone.
     *nricp*: ``trimesh.registration.nricp_amberg(template, target, source_landmarks=(tri, bary),
     target_positions=..., steps=..., distance_threshold=0.1)`` (Amberg et al. 2007: an affine transform per
     vertex, stiffness and landmark terms, sparse normal equations by SciPy's SuperLU, single-threaded).
@@ -123,10 +124,12 @@ SHELL_LANDMARKS = ("lm08", "lm27", "lm30", "lm33", "lm36", "lm39", "lm42", "lm45
 #: facemorph FitOptions passed explicitly (everything else is the FitOptions default; see the module notes).
 FM_OPTIONS = {"group": GROUP, "max_outer": 8}
 
-#: The facemorph runs reported: name -> FitOptions overrides of FM_OPTIONS.
+#: The facemorph runs reported: name -> FitOptions overrides of FM_OPTIONS (``"_landmarks": "attachments"``:
+#: the landmarks as plain attachment points, as before the landmark term).
 FM_VARIANTS = {
     "facemorph": {},
-    "facemorph_low_smoothing": {"alpha": (1e-4, 1e-4), "beta": (1e-4, 1e-4, 1e-4)},
+    "facemorph_low_smoothing": {"alpha": (1e-3, 1e-3), "beta": (1e-3, 1e-3, 1e-3)},
+    "facemorph_no_landmarks": {"_landmarks": "none"},
 }
 
 #: trimesh's default nricp_amberg schedule (ws smoothness, wl landmarks, wn normals, max_iter), spelled out.
@@ -314,14 +317,18 @@ def run_facemorph(prob: Problem, options: dict | None = None) -> tuple[dict, obj
 
     from facemorph.fit import FitOptions, fit_surface
 
-    opts = FitOptions(**dict(FM_OPTIONS, **(options or {})))
+    from facemorph.fit import Landmarks
+
+    options = dict(options or {})
+    how = options.pop("_landmarks", "landmarks")
+    opts = FitOptions(**dict(FM_OPTIONS, **options))
     el = torch.as_tensor([prob.case.landmarks[k][0] for k in prob.names])
     xi = torch.as_tensor(np.stack([prob.case.landmarks[k][1] for k in prob.names]), dtype=torch.float64)
-    att = (el, xi, torch.as_tensor(prob.targets, dtype=torch.float64))
+    lm = Landmarks(el, xi, torch.as_tensor(prob.targets, dtype=torch.float64), tuple(prob.names))
     pts = torch.as_tensor(prob.points, dtype=torch.float64)
     nrm = torch.as_tensor(prob.normals, dtype=torch.float64)
     t0, c0 = time.perf_counter(), time.process_time()
-    res = fit_surface(prob.case.host, pts, opts, normals=nrm, attachments=att)
+    res = fit_surface(prob.case.host, pts, opts, normals=nrm, landmarks=lm if how == "landmarks" else None)
     elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     m = res.metrics
     return {"time_s": elapsed, "cpu_s": cpu, "iterations": m["iterations"], "evaluations": m["evaluations"],

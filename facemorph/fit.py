@@ -117,7 +117,7 @@ class FitOptions:
     tol: float = 5e-3  # stop when the data RMS changes by less than this fraction in a round
     decrease_tol: float = 1e-5  # stop when the predicted remaining decrease is below this × F after a round
     noise: float | None = None  # mm: the scan's noise, if known; a data RMS at or below it stops the fit
-    inner_tol: float = 1e-6  # stop an inner solve when its predicted remaining decrease is below this × F
+    inner_tol: float = 3e-6  # stop an inner solve when its predicted remaining decrease is below this × F
     cutoff: float | None = None  # mm: points farther than this from the surface are ignored
     normal_angle: float | None = 60.0  # degrees: max angle between data normal and surface normal
     robust: str = "none"  # none | huber | cauchy | tukey (IRLS in the outer loop)
@@ -504,10 +504,27 @@ class _Problem:
         return f, torch.minimum(rmin, rc)
 
 
-def _prepare(mesh, points, opts, weights, normals, attachments, initial, device, dtype) -> tuple[_Problem, Tensor]:
-    """Check the inputs and build the fixed parts of the fit; returns them and the start ``(B, P, 3)``."""
+_PATTERNS: dict[tuple, object] = {}
+
+
+def _pattern(ref: HermiteMesh, free: Tensor, live: Tensor | None):
+    """The Hessian pattern of a template's free unknowns, kept for the last few templates (a batch, a bench
+    or a notebook fits one template many times; the pattern and its band ordering depend on the topology
+    only)."""
     from .precondition import HessianPattern
 
+    key = (ref.dof_index.cpu().numpy().tobytes(), ref.dof_coef.cpu().numpy().tobytes(), free.cpu().numpy().tobytes(),
+           None if live is None else live.cpu().numpy().tobytes(), str(ref.device), str(ref.dtype))
+    pat = _PATTERNS.get(key)
+    if pat is None:
+        if len(_PATTERNS) >= 4:
+            _PATTERNS.pop(next(iter(_PATTERNS)))
+        pat = _PATTERNS[key] = HessianPattern(ref, free, live)
+    return pat
+
+
+def _prepare(mesh, points, opts, weights, normals, attachments, initial, device, dtype) -> tuple[_Problem, Tensor]:
+    """Check the inputs and build the fixed parts of the fit; returns them and the start ``(B, P, 3)``."""
     ref = mesh.to(device=device, dtype=dtype)
     if ref.batch_shape != ():
         raise MeshError("the template must be one mesh (the subjects are the batch)")
@@ -599,7 +616,7 @@ def _prepare(mesh, points, opts, weights, normals, attachments, initial, device,
                                                                    dofs=live)
     kv = ell**2 if rel else 1.0
     prob = _Problem(opts, ref, pts, base_w, nrm, n_pts, faces, free, u0, live, J0, gw, V0, quad, attach, smooth,
-                    HessianPattern(ref, free, live), ell, opts.volume_local * kv, opts.volume_global * kv,
+                    _pattern(ref, free, live), ell, opts.volume_local * kv, opts.volume_global * kv,
                     reference_jacobians(ref, GN_ORDER))
     return prob, u_start
 
@@ -635,7 +652,7 @@ class _SurfaceData:
     def __call__(self, u: Tensor) -> Tensor:
         self.tracker.update(u)
         f = self.tracker.data_term(u, self.wu) / self.wsum
-        return f if self.landmarks is None else f + self.landmarks(self.prob.ref, u)
+        return f if self.landmarks is None else f + _landmark_value(self.prob, self.landmarks, u)
 
 
 def _expand(prob: _Problem, data: "_SurfaceData", proj):
@@ -812,7 +829,19 @@ def _landmark_form(prob: _Problem, state: _Round) -> ElementQuadratic | None:
         w = count * robust_weights(r, prob.opts.landmark_loss, prob.opts.landmark_scale)
     state.lm_weights = w
     q = quadratic_from_points(prob.ref, el, xi, t, w, metric=G, dofs=prob.live)
-    return _per_subject_mean(q, state.w.sum(-1))
+    form = _per_subject_mean(q, state.w.sum(-1))
+    # The same value, evaluated at the K material points directly (the form's blocks span every element and
+    # serve the Gauss–Newton Hessian; an evaluation needs the landmarks' elements only).
+    form.direct = (el, xi, t, G, w / state.w.sum(-1).clamp_min(1e-300)[:, None])
+    return form
+
+
+def _landmark_value(prob: _Problem, lm: ElementQuadratic, u: Tensor) -> Tensor:
+    """The landmark term at ``u`` ``(B,)`` from its points (see :func:`_landmark_form`)."""
+    el, xi, t, G, w = lm.direct
+    x = prob.ref.evaluate(el, xi, params=u) if u.shape[0] > 1 else prob.ref.evaluate(el[0], xi[0], params=u[0])[None]
+    r = x - t
+    return (w * (r * (G @ r[..., None])[..., 0]).sum(-1)).sum(-1)
 
 
 def _data_term(prob: _Problem, state: _Round):

@@ -75,6 +75,7 @@ class ElementQuadratic:
     scale: float = 1.0
     u0: Tensor | None = None
     dofs: Tensor | None = None  # the local DOFs the blocks act on (all when None): see HermiteMesh.live_dofs
+    direct: tuple | None = None  # optional data to evaluate the same form from its points (the fit's landmarks)
 
     @property
     def coupled(self) -> bool:

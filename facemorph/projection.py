@@ -765,7 +765,8 @@ class SurfaceTracker:
     inner solve, which re-projects at every evaluation of its point-to-surface data term.
 
     Starts from an exact projection (``previous``, :func:`project_to_faces`); :meth:`update` takes each
-    point's closest point from its last one by two safeguarded Newton steps on its face and continues the
+    point's closest point from its last one by a safeguarded Newton step on its face (solved to convergence
+    where that step was not tiny: the surface moved far since) and continues the
     minima that land on an edge shared with other faces onto them (as :func:`project_to_faces` does). No
     global search: exact while no point's closest face moves farther than a neighbour of its last one.
     :meth:`data_term` is the points' weighted squared distance as a differentiable function of the
@@ -774,7 +775,7 @@ class SurfaceTracker:
     """
 
     def __init__(self, mesh: HermiteMesh, points: Tensor, previous: Projection, faces: np.ndarray,
-                 resolution: int = 4, newton: int = 2) -> None:
+                 resolution: int = 4, newton: int = 1) -> None:
         self.mesh = mesh
         self.faces = np.unique(np.asarray(faces, dtype=np.int64).reshape(-1, 2), axis=0)
         self.batch, self.p, self.sub, self.N = _flatten_batch(mesh, points)
@@ -795,9 +796,10 @@ class SurfaceTracker:
             F = len(fs.faces)
             Q = fs.Q[self.sub * F + self.row]
             uv, d2, last = _newton_lean(Q, self.p, self.uv, self.newton)
-            # Rows whose last step was not tiny (the surface moved far since their last closest point, e.g.
-            # after a rejected line-search trial) are solved to convergence.
-            slow = torch.nonzero(last > 1e-7).reshape(-1)
+            # Newton converges quadratically: after a step of size s the error is ~s², so rows whose step was
+            # below 1e-4 (in ξ) are converged to ~1e-8. Rows with a larger one (the surface moved far since
+            # their last closest point, e.g. after a rejected line-search trial) are solved to convergence.
+            slow = torch.nonzero(last > 1e-4).reshape(-1)
             if slow.numel():
                 uv[slow], d2[slow] = _face_newton(Q[slow], self.p[slow], uv[slow], 50, self.tol)
             touch = torch.nonzero(_touch(uv, 10 * self.tol).any(1)).reshape(-1)
