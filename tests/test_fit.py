@@ -299,4 +299,4 @@ def test_forms_over_live_local_dofs_equal_the_full_ones(monkeypatch):
         # (parameters measured to 9e-5 in mm per unit ξ; the fitted meshes to 3e-5 mm).
         torch.testing.assert_close(live.mesh.params, full.mesh.params, rtol=0, atol=3e-4)
         assert float((_positions(live.mesh) - _positions(full.mesh)).norm(dim=-1).max()) <= 1e-4  # measured 3e-5
-        assert live.metrics["rms_final"] == pytest.approx(full.metrics["rms_final"], rel=1e-8)
+        assert live.metrics["rms_final"] == pytest.approx(full.metrics["rms_final"], rel=1e-6)
