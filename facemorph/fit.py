@@ -525,7 +525,8 @@ def _pattern(ref: HermiteMesh, free: Tensor, live: Tensor | None):
 
 def _prepare(mesh, points, opts, weights, normals, attachments, initial, device, dtype) -> tuple[_Problem, Tensor]:
     """Check the inputs and build the fixed parts of the fit; returns them and the start ``(B, P, 3)``."""
-    ref = mesh.to(device=device, dtype=dtype)
+    ref = mesh.to(device=device if device is not None else mesh.device, dtype=dtype if dtype is not None else mesh.dtype)
+    dtype = ref.dtype
     if ref.batch_shape != ():
         raise MeshError("the template must be one mesh (the subjects are the batch)")
     if ref.dim != 3:
@@ -870,7 +871,7 @@ def fit_surface(
     callback: Callable[[dict], None] | None = None,
     initial: Tensor | None = None,
     device=None,
-    dtype: torch.dtype = torch.float64,
+    dtype: torch.dtype | None = None,
     threads: int | str | None = "auto",
 ) -> FitResult:
     """Fit ``mesh``'s face group to ``points`` with volume preservation.
@@ -889,7 +890,8 @@ def fit_surface(
         initial: optional ``(P, 3)`` parameters to start from (e.g. a checkpoint of an earlier round) while
             ``mesh`` stays the reference of the volume and smoothing terms; held rows keep ``mesh``'s values.
             ``metrics["rms_initial"]`` is always the reference's, ``metrics["rms_start"]`` the start's.
-        device, dtype: where and in what precision to fit (float64 on the CPU by default).
+        device, dtype: where and in what precision to fit (default: the mesh's). The result is on that
+            device in that dtype; in float32 the preconditioner and the tolerances are float32's too.
         threads: torch and BLAS threads for the fit (see :func:`fit_surfaces`).
 
     Returns:
@@ -933,7 +935,7 @@ def fit_surfaces(
     callback: Callable[[int, dict], None] | None = None,
     initial: Sequence[Tensor | None] | None = None,
     device=None,
-    dtype: torch.dtype = torch.float64,
+    dtype: torch.dtype | None = None,
     measure_reference: bool = True,
     threads: int | str | None = "auto",
 ) -> list[FitResult | FitError]:

@@ -111,16 +111,22 @@ def _labels_per_dir(kind: str) -> int:
     return 2 if kind == "hermite" else 1
 
 
-@functools.lru_cache(maxsize=None)
+_LABELS: dict[tuple[str, ...], tuple[tuple[int, ...], ...]] = {}
+
+
 def label_multi_indices(basis: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
     """Derivative multi-indices (k₁, k₂, k₃) of a node's labels, in element-local order.
 
     For a tricubic Hermite basis these are the 8 labels of ``LABEL_NAMES``; for trilinear only ``(0, 0, 0)``;
     for a mixed basis (``hermite, hermite, linear``) the Hermite directions' labels with ξ₁ fastest.
+    (Cached in a plain dict: torch.compile traces through it, not through ``functools.lru_cache``.)
     """
-    per = [range(_labels_per_dir(k)) for k in basis]
-    # itertools.product varies the last factor fastest; reverse so that direction 1 is fastest.
-    return tuple(tuple(reversed(t)) for t in itertools.product(*reversed(per)))
+    basis = tuple(basis)
+    if basis not in _LABELS:
+        per = [range(_labels_per_dir(k)) for k in basis]
+        # itertools.product varies the last factor fastest; reverse so that direction 1 is fastest.
+        _LABELS[basis] = tuple(tuple(reversed(t)) for t in itertools.product(*reversed(per)))
+    return _LABELS[basis]
 
 
 def label_index(multi: Sequence[int]) -> int:

@@ -15,7 +15,6 @@ This module imports torch and numpy only.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field
 from typing import Iterable, NamedTuple, Sequence
 
@@ -251,9 +250,104 @@ class HermiteMesh:
         new.markers = list(self.markers)
         return new
 
-    def to(self, device=None, dtype: torch.dtype | None = None) -> "HermiteMesh":
-        """Move parameters (and the DOF map) to ``device`` / ``dtype``."""
-        return self.with_params(self.params.to(device=device, dtype=dtype))
+    def to(self, *args, **kwargs) -> "HermiteMesh":
+        """The mesh on another device and/or in another floating dtype, in every form
+        :meth:`torch.Tensor.to` takes: ``mesh.to("cuda")``, ``mesh.to(torch.float32)``,
+        ``mesh.to("cpu", torch.float64)``, ``mesh.to(device=..., dtype=...)``, ``mesh.to(other_tensor)``.
+
+        Raises:
+            FacemorphError: CUDA (or another device) asked for where it is not available, or a dtype that is not
+                floating point.
+        """
+        from .errors import FacemorphError
+
+        probe = torch.empty(0, dtype=self.dtype)  # Tensor.to's parsing, on an empty CPU tensor
+        dev = kwargs.get("device")
+        for a in args:
+            if isinstance(a, (str, torch.device)):
+                dev = a
+            elif isinstance(a, Tensor):
+                dev = a.device
+        if dev is not None:
+            d = torch.device(dev)
+            if d.type == "cuda" and not torch.cuda.is_available():
+                raise FacemorphError(f"mesh.to({str(dev)!r}): CUDA is not available in this torch build or machine "
+                                     f"(torch {torch.__version__}); use 'cpu'")
+            if d.type not in ("cpu", "cuda", "meta") and not getattr(torch, d.type, None):
+                raise FacemorphError(f"mesh.to({str(dev)!r}): unknown device type")
+        try:
+            target = probe.to(*[a if not isinstance(a, Tensor) else torch.empty(0, dtype=a.dtype) for a in args],
+                              **{k: v for k, v in kwargs.items() if k != "device"})
+        except (TypeError, RuntimeError) as exc:
+            raise FacemorphError(f"mesh.to: {exc}") from None
+        if not target.dtype.is_floating_point:
+            raise FacemorphError(f"mesh.to: the parameters must stay floating point, got {target.dtype}")
+        return self.with_params(self.params.to(device=dev if dev is not None else self.device, dtype=target.dtype))
+
+    def float(self) -> "HermiteMesh":
+        """The mesh in float32 (same device)."""
+        return self.to(torch.float32)
+
+    def double(self) -> "HermiteMesh":
+        """The mesh in float64 (same device)."""
+        return self.to(torch.float64)
+
+    def cpu(self) -> "HermiteMesh":
+        return self.to("cpu")
+
+    def cuda(self, device: int | str | None = None) -> "HermiteMesh":
+        """The mesh on a CUDA device (a clear :class:`FacemorphError` where there is none)."""
+        return self.to("cuda" if device is None else (f"cuda:{device}" if isinstance(device, int) else device))
+
+    def detach(self) -> "HermiteMesh":
+        """The same mesh with parameters detached from any autograd graph (shared storage)."""
+        return self.with_params(self.params.detach())
+
+    def clone(self) -> "HermiteMesh":
+        """An independent copy: parameters cloned, groups and markers copied."""
+        new = self.with_params(self.params.clone())
+        new.groups = {k: MeshGroup(g.elements.copy(), g.faces.copy(), g.nodes.copy()) for k, g in self.groups.items()}
+        new.markers = [Marker(m.name, int(m.element), np.asarray(m.xi).copy()) for m in self.markers]
+        return new
+
+    def state_dict(self) -> dict:
+        """Everything the mesh is, as tensors, strings and numbers only: what ``torch.save`` stores and
+        ``torch.load(..., weights_only=True)`` reads back (:meth:`from_state_dict`)."""
+        t = lambda a: torch.as_tensor(np.asarray(a))  # noqa: E731
+        return {
+            "version": 1,
+            "params": self.params.detach(),
+            "basis": list(self.basis),
+            "dof_index": self.dof_index,
+            "dof_coef": self.dof_coef,
+            "element_nodes": t(self.element_nodes),
+            "node_ids": t(self.node_ids),
+            "param_node": t(self.param_node),
+            "param_label": t(self.param_label),
+            "param_version": t(self.param_version),
+            "element_ids": t(self.element_ids),
+            "groups": {k: {"elements": t(g.elements), "faces": t(g.faces), "nodes": t(g.nodes)}
+                       for k, g in self.groups.items()},
+            "markers": [{"name": m.name, "element": int(m.element), "xi": t(m.xi)} for m in self.markers],
+            "datapoints": None if self.datapoints is None else t(self.datapoints),
+            "datapoint_ids": None if self.datapoint_ids is None else t(self.datapoint_ids),
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> "HermiteMesh":
+        """The mesh of :meth:`state_dict`."""
+        n = lambda a: None if a is None else a.cpu().numpy()  # noqa: E731
+        groups = {k: MeshGroup(n(g["elements"]), n(g["faces"]), n(g["nodes"])) for k, g in state["groups"].items()}
+        markers = [Marker(m["name"], int(m["element"]), n(m["xi"])) for m in state["markers"]]
+        return cls(state["params"], tuple(state["basis"]), state["dof_index"], state["dof_coef"],
+                   n(state["element_nodes"]), n(state["node_ids"]), n(state["param_node"]), n(state["param_label"]),
+                   n(state["param_version"]), n(state["element_ids"]), groups, markers, n(state["datapoints"]),
+                   n(state["datapoint_ids"]))
+
+    def __reduce_ex__(self, protocol):
+        # Pickled (torch.save) as its state dict and a registered safe rebuild function, so that
+        # torch.load(..., weights_only=True), torch's default, reads it back.
+        return (_mesh_from_state, (self.state_dict(),))
 
     def same_topology(self, other: "HermiteMesh") -> bool:
         """Whether ``other`` has the same basis, element DOF map and element nodes."""
@@ -397,7 +491,10 @@ class HermiteMesh:
                 f"xi must have shape (*, N, {self.dim}) matching elements (*, N); got xi {tuple(xi.shape)}, "
                 f"elements {tuple(elements.shape)}"
             )
-        if elements.numel() and (int(elements.min()) < 0 or int(elements.max()) >= self.n_elements):
+        # The range check reads the indices back (a device sync): skipped while torch.compile traces, where
+        # it would break the graph (a compiled caller checks its inputs once, outside).
+        if not torch.compiler.is_compiling() and elements.numel() and (
+                int(elements.min()) < 0 or int(elements.max()) >= self.n_elements):
             raise MeshError(f"element indices out of range [0, {self.n_elements})")
         return elements.long(), xi
 
@@ -645,6 +742,14 @@ class HermiteMesh:
         )
 
 
+def _mesh_from_state(state: dict) -> "HermiteMesh":
+    """Unpickling hook of :class:`HermiteMesh` (a safe global for ``torch.load(weights_only=True)``)."""
+    return HermiteMesh.from_state_dict(state)
+
+
+torch.serialization.add_safe_globals([_mesh_from_state])
+
+
 class Tessellation(NamedTuple):
     """Triangulated faces: per-vertex material coordinates kept for data transfer and projection seeds."""
 
@@ -683,8 +788,14 @@ def _measure(J: Tensor) -> Tensor:
     return J[..., 0].norm(dim=-1)
 
 
-@functools.lru_cache(maxsize=32)
+_GAUSS_BASIS: dict[tuple, tuple[Tensor, Tensor]] = {}
+
+
 def _gauss_basis(basis: tuple[str, ...], order: int, dtype: torch.dtype, device: str) -> tuple[Tensor, Tensor]:
-    """First-derivative basis ``(G, d, L)`` and weights ``(G,)`` at the Gauss points, built once."""
-    pts, w = hermite.gauss_rule(len(basis), order, dtype, device)
-    return hermite.tensor_basis(basis, pts, _FIRST[len(basis)]), w
+    """First-derivative basis ``(G, d, L)`` and weights ``(G,)`` at the Gauss points, built once (a plain dict,
+    not ``functools.lru_cache``, which torch.compile cannot trace through)."""
+    key = (basis, order, dtype, device)
+    if key not in _GAUSS_BASIS:
+        pts, w = hermite.gauss_rule(len(basis), order, dtype, device)
+        _GAUSS_BASIS[key] = (hermite.tensor_basis(basis, pts, _FIRST[len(basis)]), w)
+    return _GAUSS_BASIS[key]
