@@ -873,6 +873,7 @@ def fit_surface(
     device=None,
     dtype: torch.dtype | None = None,
     threads: int | str | None = "auto",
+    progress: bool = False,
 ) -> FitResult:
     """Fit ``mesh``'s face group to ``points`` with volume preservation.
 
@@ -893,6 +894,7 @@ def fit_surface(
         device, dtype: where and in what precision to fit (default: the mesh's). The result is on that
             device in that dtype; in float32 the preconditioner and the tolerances are float32's too.
         threads: torch and BLAS threads for the fit (see :func:`fit_surfaces`).
+        progress: show a progress bar of the rounds (``tqdm.auto``: a widget in a notebook).
 
     Returns:
         a :class:`FitResult` with the fitted mesh (same topology, ids and groups); ``metrics["converged"]``
@@ -916,6 +918,7 @@ def fit_surface(
         device=device,
         dtype=dtype,
         threads=threads,
+        progress=progress,
     )
     if isinstance(res, BaseException):
         raise res
@@ -938,6 +941,7 @@ def fit_surfaces(
     dtype: torch.dtype | None = None,
     measure_reference: bool = True,
     threads: int | str | None = "auto",
+    progress: bool = False,
 ) -> list[FitResult | FitError]:
     """Fit one template to B subjects' points as one batched problem (the leading batch dimension of the
     parameters): one projection, one objective evaluation and one inner solver call serve all subjects.
@@ -954,6 +958,7 @@ def fit_surfaces(
 
     ``threads``: torch and BLAS threads for the fit (:func:`facemorph.threads.resolve`; ``"auto"``: one
     unless the problem is large and cores are free; ``None``: the current settings), restored after.
+    ``progress``: a progress bar of the rounds (``tqdm.auto``).
 
     Returns:
         one :class:`FitResult` or :class:`FitError` per subject, in order.
@@ -965,9 +970,26 @@ def fit_surfaces(
 
     opts = options or FitOptions()
     n_unknowns = 3 * len(free_rows(mesh, opts.fixed)) if opts.fixed else 3 * mesh.n_params
-    with limited(resolve(threads, n_unknowns)):
-        return _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, truth, callback, initial,
-                             device, dtype)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=opts.max_outer, desc="fit", unit="round", leave=True)
+        inner_cb = callback
+
+        def callback(b, rec, _cb=inner_cb):  # noqa: F811 - the bar wraps the caller's callback
+            if b == 0:
+                bar.update(1)
+                bar.set_postfix(rms=f"{rec['rms']:.4g}", dV=f"{rec['volume_change_percent']:+.3g}%")
+            if _cb is not None:
+                _cb(b, rec)
+    try:
+        with limited(resolve(threads, n_unknowns)):
+            return _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, truth, callback,
+                                 initial, device, dtype)
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def _landmark_tensors(prob: _Problem, landmarks, p_ref) -> tuple | None:

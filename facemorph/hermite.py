@@ -13,7 +13,6 @@ This module imports torch and numpy only.
 
 from __future__ import annotations
 
-import functools
 import itertools
 from typing import Sequence
 
