@@ -126,11 +126,20 @@ def _child(fn, args, q):
 
 def isolated(fn, *args) -> dict:
     """``fn(*args)`` in a fresh process ('spawn'), with its peak resident memory."""
+    import queue
+
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     p = ctx.Process(target=_child, args=(fn, args, q))
     p.start()
-    out = q.get()
+    while True:  # a child killed (out of memory) sends nothing: its exit code is the result
+        try:
+            out = q.get(timeout=5)
+            break
+        except queue.Empty:
+            if not p.is_alive():
+                out = {"error": f"the process died (exit code {p.exitcode}: killed, e.g. out of memory)"}
+                break
     p.join()
     return out
 

@@ -504,6 +504,30 @@ class _Problem:
         return f, torch.minimum(rmin, rc)
 
 
+def _check_scale(ref: HermiteMesh, faces: np.ndarray, points: Sequence[Tensor], group: str) -> None:
+    """Data and model in the same units and place: the data's extent (bounding-box diagonal) within 10× of
+    the fitted faces', and the data's centre within that many extents of them. A scan in metres on a mesh in
+    millimetres (1000×), or an unregistered scan, is an error before any work, not a fit that moves the mesh
+    rigidly and reports a tiny RMS."""
+    with torch.no_grad():
+        V = ref.tessellate(None, 2, faces=faces).vertices.reshape(-1, 3)
+    lo, hi = V.amin(0), V.amax(0)
+    ext = float((hi - lo).norm())
+    for b, p in enumerate(points):
+        who = f"subject {b}: " if len(points) > 1 else ""
+        plo, phi = p.amin(0), p.amax(0)
+        pext = float((phi - plo).norm())
+        ratio = pext / max(ext, 1e-300)
+        if not 0.1 <= ratio <= 10.0 and len(p) > 1:
+            raise MeshError(f"{who}the data's extent is {pext:.4g} (bounding-box diagonal) and the {group!r} faces' is "
+                            f"{ext:.4g} mesh units: {ratio:.3g}× apart. Are they in the same units (a scan in metres on "
+                            "a mesh in millimetres is 1000×)? Convert one (runs: scan.units) or register the scan first")
+        gap = float((0.5 * (plo + phi) - 0.5 * (lo + hi)).norm())
+        if gap > 10.0 * max(ext, pext):
+            raise MeshError(f"{who}the data's centre lies {gap:.4g} mesh units from the {group!r} faces' (their extent "
+                            f"{ext:.4g}): the data are not in the model's frame (register the scan first)")
+
+
 _PATTERNS: dict[tuple, object] = {}
 
 
@@ -570,6 +594,7 @@ def _prepare(mesh, points, opts, weights, normals, attachments, initial, device,
     nrm = None if all(x is None for x in normals) else _pad(normals, N, (3,), 0.0, dtype, dev)
     faces = ref.faces_of(opts.group)
     ref.check_inverted(opts.check_samples)
+    _check_scale(ref, faces, pts_l, opts.group)
     u0 = ref.params.detach().clone()
     free = torch.as_tensor(free_rows(ref, opts.fixed), device=dev)
     if len(free) == 0:

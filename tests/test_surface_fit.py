@@ -323,3 +323,13 @@ def test_threads_setting_is_applied_and_restored():
     with limited(1):
         assert torch.get_num_threads() == 1
     assert torch.get_num_threads() == before
+
+
+def test_data_in_other_units_than_the_mesh_is_an_error(small):
+    mesh, case = small
+    with pytest.raises(MeshError, match=r"1e\+03×|1000×|units"):
+        fit_surface(mesh, case.points * 1e-3)  # metres on a millimetre mesh
+    with pytest.raises(MeshError, match="units"):
+        fit_surface(mesh, case.points * 1e3)
+    with pytest.raises(MeshError, match="frame"):
+        fit_surface(mesh, case.points + 1e5)
