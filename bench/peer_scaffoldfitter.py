@@ -316,11 +316,13 @@ class ShellProblem(Problem):
     group = "skin"
     case = "shell"
 
-    def __init__(self, tmp: str, n_points=3000, noise=0.2, seed=0, n_material=N_MATERIAL):
+    def __init__(self, tmp: str, n_points=3000, noise=0.2, seed=0, n_material=N_MATERIAL, markers: int = 0):
         import torch
 
         from cases import shell_case, sphere_shell_patch
-        from facemorph.io.exformat import read_ex
+        from facemorph.io.exformat import read_ex, write_datapoints as fm_write_datapoints, write_ex
+        from facemorph.mesh import Marker
+        from facemorph.synthetic import sample_surface
 
         os.makedirs(tmp, exist_ok=True)
         self.tmp, self.noise = tmp, noise
@@ -330,7 +332,22 @@ class ShellProblem(Problem):
         self.ref = ref = read_ex(self.model_path)
         c = shell_case(ref, n_points, noise, seed, n_material=n_material)
         self.points = c.points.numpy()
-        write_datapoints(self.data_path, self.points, self.group)
+        self.markers = markers
+        if markers:
+            # Markers: skin material points of the model (EX marker_location + marker_name, a 'marker' group)
+            # and their true deformed positions in the data file (the data's 'marker' group): what both
+            # scaffoldfitter and facemorph take from the files.
+            g = torch.Generator().manual_seed(1000 + seed)
+            _, me, mxi = sample_surface(ref, self.group, markers, None, generator=g)
+            names = [f"marker{i + 1}" for i in range(markers)]
+            with torch.no_grad():
+                targets = c.phi(ref.evaluate(me, mxi)).numpy()
+            ref.markers = [Marker(n, int(e), x.numpy()) for n, e, x in zip(names, me, mxi)]
+            write_ex(ref, self.model_path)
+            fm_write_datapoints(self.data_path, self.points, dict(zip(names, targets)),
+                                {self.group: np.arange(len(self.points))})
+        else:
+            write_datapoints(self.data_path, self.points, self.group)
         el, xi = c.material
         self.mat_el, self.mat_xi = el.numpy(), xi.numpy()
         self.skin = c.skin
@@ -379,17 +396,28 @@ def run_scaffoldfitter(model_path: str, data_path: str, out_path: str, s: dict, 
     return {"time_s": elapsed, "cpu_s": cpu, "load_s": t_load, "own_rms": rms, "own_max": mx}
 
 
-def run_facemorph(model_path: str, points: np.ndarray, options: dict, group: str = GROUP) -> tuple[dict, object]:
-    """Read the model with ``read_ex`` and fit it with ``fit_surface``; returns (timings + metrics, mesh)."""
+def run_facemorph(model_path: str, points: np.ndarray, options: dict, group: str = GROUP,
+                  data_path: str | None = None) -> tuple[dict, object]:
+    """Read the model with ``read_ex`` and fit it with ``fit_surface``; returns (timings + metrics, mesh). With
+    ``data_path``, the data file's named markers are the landmarks of the model's markers of those names."""
     import torch
 
-    from facemorph.fit import FitOptions, fit_surface
-    from facemorph.io.exformat import read_ex
+    from facemorph.fit import FitOptions, Landmarks, fit_surface
+    from facemorph.io.exformat import read_datapoints, read_ex
 
     opts = FitOptions(group=group, **options)
     t0, c0 = time.perf_counter(), time.process_time()
     mesh = read_ex(model_path)
-    res = fit_surface(mesh, torch.as_tensor(points, dtype=torch.float64), opts)
+    landmarks = None
+    if data_path is not None and mesh.markers:
+        dm = read_datapoints(data_path).markers
+        mk = [m for m in mesh.markers if m.name in dm]
+        if mk:
+            landmarks = Landmarks(torch.as_tensor([m.element for m in mk]),
+                                  torch.as_tensor(np.stack([m.xi for m in mk]), dtype=torch.float64),
+                                  torch.as_tensor(np.stack([dm[m.name] for m in mk]), dtype=torch.float64),
+                                  tuple(m.name for m in mk))
+    res = fit_surface(mesh, torch.as_tensor(points, dtype=torch.float64), opts, landmarks=landmarks)
     elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     m = res.metrics
     return {"time_s": elapsed, "cpu_s": cpu, "fit_time_s": m["time_s"], "iterations": m["iterations"],
@@ -428,7 +456,8 @@ def compare(prob: Problem, repeat: int = 2, sf_settings: dict | None = None, fm_
     for _ in range(max(1, repeat)):
         for name, s in variants:
             for _ in range(max(1, fm_repeat)):
-                info, mesh = run_facemorph(prob.model_path, prob.points, fm_options, prob.group)
+                info, mesh = run_facemorph(prob.model_path, prob.points, fm_options, prob.group,
+                                           prob.data_path if getattr(prob, "markers", 0) else None)
                 fm_runs.append(info)
             path = os.path.join(prob.tmp, f"{name}_fitted.exf")
             sf_runs[name].append(run_scaffoldfitter(prob.model_path, prob.data_path, path, s))
@@ -439,6 +468,9 @@ def compare(prob: Problem, repeat: int = 2, sf_settings: dict | None = None, fm_
     if fm_options:  # facemorph's defaults too, timed once
         info, m_def = run_facemorph(prob.model_path, prob.points, {}, prob.group)
         out["facemorph_defaults"] = {**info, **prob.measure(m_def)}
+    if getattr(prob, "markers", 0):  # the same fit without its markers, timed once
+        info, m_nom = run_facemorph(prob.model_path, prob.points, fm_options, prob.group)
+        out["facemorph_without_markers"] = {**info, **prob.measure(m_nom)}
     for name, s in variants:
         path = os.path.join(prob.tmp, f"{name}_fitted.exf")
         sf = _best(sf_runs[name])
@@ -462,6 +494,9 @@ def compare(prob: Problem, repeat: int = 2, sf_settings: dict | None = None, fm_
     if prob.case == "shell":
         out["goal"].update({"rounds_le_3": fm["rounds"] <= 3, "fit_le_1s": fm["fit_time_s"] <= 1.0,
                             "volume_change_le_0.01pct": abs(fm["volume_change_percent"]) <= 0.01})
+        if "facemorph_without_markers" in out:
+            out["goal"]["markers_lower_material_rms"] = (
+                fm["material_rms"] < out["facemorph_without_markers"]["material_rms"])
     else:
         out["goal"]["material_rms_le_0.05mm"] = fm["material_rms"] <= 0.05
     out["notes"] = sorted(set(notes))
@@ -493,6 +528,8 @@ def main() -> None:
     ap.add_argument("--case", choices=["box", "shell"], default="box",
                     help="box: the flat scaffoldmaker box; shell: the curved sphere-shell patch with cross derivatives")
     ap.add_argument("--points", type=int, default=None, help="skin points (default: 5000 box, 3000 shell)")
+    ap.add_argument("--markers", type=int, default=0,
+                    help="shell: this many skin markers in the model and data files (both peers use them)")
     ap.add_argument("--elements", type=int, nargs=3, default=[6, 4, 1])
     ap.add_argument("--amplitude", type=float, default=5.0, help="mm")
     ap.add_argument("--noise", type=float, default=0.2, help="mm")
@@ -512,7 +549,7 @@ def main() -> None:
         if args.case == "box":
             prob = Problem(args.keep or scratch, args.elements, args.points or 5000, args.amplitude, args.noise, args.seed)
         else:
-            prob = ShellProblem(args.keep or scratch, args.points or 3000, args.noise, args.seed)
+            prob = ShellProblem(args.keep or scratch, args.points or 3000, args.noise, args.seed, markers=args.markers)
         if args.sweep:
             sweep(prob)
             return
@@ -532,7 +569,7 @@ def main() -> None:
         "problem": ({"size_mm": SIZE, "elements": args.elements, "amplitude_mm": args.amplitude, "sigma_mm": SIGMA}
                     if args.case == "box" else {"mesh": "scaffoldmaker 3D Sphere Shell 1 patch", "elements": prob.ref.n_elements,
                                                 "parameters": prob.ref.n_params, "deformation": "twist_bulge_map"})
-                   | {"noise_mm": args.noise, "seed": args.seed, "material_points": sum(N_MATERIAL),
+                   | {"noise_mm": args.noise, "seed": args.seed, "material_points": sum(N_MATERIAL), "markers": args.markers,
                       "volume_mm3": prob.V0, "truth_data_rms": prob.truth_data_rms},
         **res,
     }
