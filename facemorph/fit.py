@@ -458,6 +458,7 @@ class _Problem:
     lm: tuple | None = None  # landmarks (elements (B, K), xi (B, K, 3), targets (B, K, 3), data counts (B, K))
     normal_dir: int = 2  # the ξ direction normal to the fitted faces (the most common one)
     edge_counts: tuple | None = None  # kept / excluded points beyond the free edge (B,) each
+    value_rows: Tensor | None = None  # positions among the free rows of the nodes' positions (label 0)
     check_dB: Tensor | None = None  # (S, 3, L) first-derivative basis at the inverted-element check's grid
     check_J0: Tensor | None = None  # (E, S) the reference's det J there
 
@@ -466,6 +467,8 @@ class _Problem:
         self.quad_blocks = H if H.dim() == 4 else H[None]
         from . import hermite
 
+        self.value_rows = torch.nonzero(torch.as_tensor(self.ref.param_label, device=self.free.device)[self.free] == 0
+                                        ).reshape(-1)
         grid = self.ref.sample_grid(self.opts.check_samples)
         dB = hermite.tensor_basis(self.ref.basis, grid, [(1, 0, 0), (0, 1, 0), (0, 0, 1)])
         self.check_dB = dB if self.live is None else dB.index_select(-1, self.live)
@@ -487,6 +490,13 @@ class _Problem:
 
     def unknowns(self, u: Tensor) -> Tensor:
         return u[:, self.free].reshape(u.shape[0], -1)
+
+    def max_step(self, d: Tensor) -> Tensor:
+        """The longest step ``t`` ``(B,)`` along directions ``d`` ``(B, n)`` that moves no node by more than
+        the length scale ℓ: a trust radius for the line search's trial steps."""
+        rows = d.reshape(d.shape[0], self.nf, 3)[:, self.value_rows]
+        move = rows.norm(dim=-1).amax(-1) if rows.shape[1] else torch.zeros(d.shape[0], dtype=d.dtype)
+        return torch.where(move > 0, self.length / move.clamp_min(torch.finfo(d.dtype).tiny), torch.ones_like(move))
 
     def volume(self, u: Tensor, with_min: bool = False):
         """The volume terms' weighted sum ``(B,)``, or None without volume terms; with ``with_min`` also the
@@ -1103,7 +1113,8 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
             start_eval = fun(prob.unknowns(state.u))
         f_first = start_eval[0]
         x, info = lbfgs(fun, prob.unknowns(state.u), max_iter=1, history=opts.history_size, tol=opts.inner_tol,
-                        active=active, first_step=1.0, precondition=pre.apply, start=start_eval)
+                        active=active, first_step=1.0, precondition=pre.apply, start=start_eval,
+                        max_step=prob.max_step)
         # Where the Gauss–Newton step took the objective below half its start, the state moved far (the
         # volume term's Hessian and the normals move with it): the factor is rebuilt where the step ended
         # and L-BFGS goes on from there. Elsewhere, and where a factorization costs more than a second
@@ -1114,7 +1125,8 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
         if opts.max_inner > 1 and bool((more & ~far).any()):
             near = more & ~far
             x_b, info_b = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
-                                active=near, first_step=1.0, precondition=pre.apply, start=info.at_end())
+                                active=near, first_step=1.0, precondition=pre.apply, start=info.at_end(),
+                                max_step=prob.max_step)
             x = torch.where(near[:, None], x_b, x)
             info.evaluations += info_b.evaluations
             info.iterations = info.iterations + info_b.iterations
@@ -1125,7 +1137,8 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
             p1 = _expand(prob, data, data.proj) if isinstance(data, _SurfaceData) else state.proj
             pre = _Preconditioners(prob, u1, _data_blocks(prob, p1, state.w, data), more)
             x2, info2 = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
-                              active=more, first_step=1.0, precondition=pre.apply, start=info.at_end())
+                              active=more, first_step=1.0, precondition=pre.apply, start=info.at_end(),
+                              max_step=prob.max_step)
             x = torch.where(more[:, None], x2, x)
             info.evaluations += info2.evaluations
             info.iterations = info.iterations + info2.iterations

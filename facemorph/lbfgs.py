@@ -61,6 +61,7 @@ def lbfgs(
     first_step: float | None = None,
     precondition: Callable[[Tensor], Tensor] | None = None,
     start: tuple[Tensor, ...] | None = None,
+    max_step: Callable[[Tensor], Tensor] | None = None,
 ) -> tuple[Tensor, LBFGSInfo]:
     """Minimise B independent objectives ``fun(x) -> (f (B,), ∇f (B, n))`` from ``x0`` ``(B, n)``.
 
@@ -77,7 +78,9 @@ def lbfgs(
     crossing is allowed, so the search cannot stall against it.
 
     ``precondition(q)`` ``(B, n) -> (B, n)``, when given, applies the initial inverse Hessian ``P``, scaled
-    by γ = sᵀy / yᵀPy of the newest curvature pair (without it ``P = I``). ``start``, when given, is
+    by γ = sᵀy / yᵀPy of the newest curvature pair (without it ``P = I``). ``max_step(d)`` ``(B, n) -> (B,)``,
+    when given, caps every trial step length along the direction ``d`` (a trust radius: a nearly singular
+    model's step can be orders of magnitude too long, and backtracking from it costs evaluations). ``start``, when given, is
     ``fun(x0)`` already evaluated by the caller (it is not evaluated again).
 
     A subject stops when the predicted remaining decrease ½ gᵀ H g (H the current inverse-Hessian model:
@@ -153,6 +156,8 @@ def lbfgs(
                 t = torch.clamp(1 / g.abs().sum(-1).clamp_min(torch.finfo(dt).tiny), max=1.0)
             else:
                 t = torch.full((B,), float(first_step), dtype=dt, device=dev)
+        if max_step is not None:
+            t = torch.minimum(t, max_step(d).to(t))
         need = act.clone()
         have = torch.zeros(B, dtype=torch.bool, device=dev)  # an Armijo point has been found
         shrunk = torch.zeros(B, dtype=torch.bool, device=dev)

@@ -117,8 +117,12 @@ def test_bad_input_is_reported(sag):
         fit_surface(sag.mesh, pts)
     with pytest.raises(MeshError, match="no group"):
         fit_surface(sag.mesh, sag.points, FitOptions(group="nose"))
+    with pytest.raises(MeshError, match="centre lies"):
+        fit_surface(sag.mesh, sag.points + 1e4)
+    with pytest.raises(MeshError, match="extent"):
+        fit_surface(sag.mesh, sag.points * 100)
     with pytest.raises(MeshError, match="usable"):
-        fit_surface(sag.mesh, sag.points + 1e4, FitOptions(cutoff=5.0))
+        fit_surface(sag.mesh, sag.points + 2.0, FitOptions(cutoff=1e-6))
     with pytest.raises(ValueError, match="volume_local"):
         FitOptions(volume_local=-1.0)
 
