@@ -109,7 +109,8 @@ def _real(threads):
     inp = prepare(cfg)
     fit_surface(inp.host, inp.points[:200], cfg.fit, threads=threads)
     t = time.perf_counter()
-    r = fit_surface(inp.host, inp.points, cfg.fit, attachments=inp.attachments, threads=threads)
+    r = fit_surface(inp.host, inp.points, cfg.fit, attachments=inp.attachments, landmarks=inp.landmarks,
+                    threads=threads)
     t = time.perf_counter() - t
     return _row(r, t, None, {"parameters": inp.host.n_params, "points": len(inp.points),
                              "points_used": r.metrics["points_used"]})

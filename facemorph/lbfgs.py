@@ -46,6 +46,7 @@ def _call(fun, x: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
     return (out[0], out[1], out[2] if len(out) > 2 else None)
 
 
+
 def lbfgs(
     fun: Callable[[Tensor], tuple[Tensor, ...]],
     x0: Tensor,
@@ -78,7 +79,8 @@ def lbfgs(
     crossing is allowed, so the search cannot stall against it.
 
     ``precondition(q)`` ``(B, n) -> (B, n)``, when given, applies the initial inverse Hessian ``P``, scaled
-    by γ = sᵀy / yᵀPy of the newest curvature pair (without it ``P = I``). ``max_step(d)`` ``(B, n) -> (B,)``,
+    by γ = sᵀy / yᵀPy of the newest curvature pair (without it ``P = I``); ``P`` must be linear (it is
+    applied once an iteration: P(q) in the two-loop recursion is assembled from P(g) and the stored P(y)). ``max_step(d)`` ``(B, n) -> (B,)``,
     when given, caps every trial step length along the direction ``d`` (a trust radius: a nearly singular
     model's step can be orders of magnitude too long, and backtracking from it costs evaluations). ``start``, when given, is
     ``fun(x0)`` already evaluated by the caller (it is not evaluated again).
@@ -108,11 +110,13 @@ def lbfgs(
     m = max(1, history)
     S = torch.zeros(B, m, n, dtype=dt, device=dev)
     Y = torch.zeros_like(S)
+    PY = torch.zeros_like(S) if precondition is not None else None  # P applied to each y (P is linear)
     rho = torch.zeros(B, m, dtype=dt, device=dev)
     gamma = torch.ones(B, dtype=dt, device=dev)
     k = 0
 
     P = (lambda q: q) if precondition is None else precondition
+    Pg = P(g)  # kept current: P(q) in the two-loop is P(g) − Σ a P(y) (one application of P an iteration)
     tiny = torch.finfo(dt).tiny
     dec = torch.zeros(B, dtype=dt, device=dev)
     for _ in range(max_iter + 1):
@@ -120,13 +124,16 @@ def lbfgs(
             break
         # Two-loop recursion, per subject (slots without a valid pair have rho = 0 and drop out).
         q = g.clone()
+        Pq = Pg.clone()
         alphas = []
         for j in range(min(k, m)):
             i = (k - 1 - j) % m
             a = rho[:, i] * torch.linalg.vecdot(S[:, i], q)
             q.addcmul_(a[:, None], Y[:, i], value=-1)
+            if PY is not None:
+                Pq.addcmul_(a[:, None], PY[:, i], value=-1)
             alphas.append((i, a))
-        r = gamma[:, None] * P(q)
+        r = gamma[:, None] * (Pq if PY is not None else q)
         for i, a in reversed(alphas):
             bb = rho[:, i] * torch.linalg.vecdot(Y[:, i], r)
             r.addcmul_(S[:, i], (a - bb)[:, None])
@@ -134,9 +141,8 @@ def lbfgs(
         gd = (g * d).sum(-1)
         bad = gd >= 0  # not a descent direction (should not happen): the preconditioned gradient, history dropped
         if bool(bad.any()):
-            pg = P(g)
-            d = torch.where(bad[:, None], -pg, d)
-            gd = torch.where(bad, -(g * pg).sum(-1), gd)
+            d = torch.where(bad[:, None], -Pg, d)
+            gd = torch.where(bad, -(g * Pg).sum(-1), gd)
             rho[bad] = 0
             gamma[bad] = 1
         # The predicted remaining decrease ½ gᵀ H g of the model this direction comes from.
@@ -208,7 +214,14 @@ def lbfgs(
         S[:, i] = torch.where(upd[:, None], s, torch.zeros_like(s))
         Y[:, i] = torch.where(upd[:, None], yv, torch.zeros_like(yv))
         rho[:, i] = torch.where(upd, 1 / torch.where(upd, sy, torch.ones_like(sy)), torch.zeros_like(sy))
-        yPy = yy if precondition is None else (yv * P(yv)).sum(-1)
+        if PY is None:
+            yPy = yy
+        else:
+            Pg_new = P(g_new)
+            Py = Pg_new - Pg
+            PY[:, i] = torch.where(upd[:, None], Py, torch.zeros_like(Py))
+            yPy = (yv * Py).sum(-1)
+            Pg = Pg_new
         gamma = torch.where(upd & (yPy > 0), sy / torch.where(upd & (yPy > 0), yPy, torch.ones_like(yPy)), gamma)
         k += 1
         decrease = f - f_new

@@ -727,37 +727,53 @@ def reproject(
     )
 
 
-def _newton_lean(Q: Tensor, p: Tensor, uv: Tensor, iters: int) -> tuple[Tensor, Tensor, Tensor]:
-    """``iters`` safeguarded Newton steps of ½‖x(u, v) − p‖² over [0, 1]² from ``uv`` (no convergence loop):
-    for a start close to the minimum (a surface that moved a little) that is already converged to rounding.
-    A step that does not lower the distance is not taken. Returns uv, the squared distance and the size of
-    the last step taken (max-norm in uv; a large one says the row has not converged)."""
+def _newton_lean(Q: Tensor, p: Tensor, uv: Tensor, iters: int, done_step: float = 0.0
+                 ) -> tuple[Tensor, Tensor, Tensor]:
+    """Up to ``iters`` safeguarded Newton steps of ½‖x(u, v) − p‖² over [0, 1]² from ``uv`` (no line search):
+    for a start close to the minimum (a surface that moved a little) one or two are converged to rounding.
+    A step that does not lower the distance is not taken; a row stops once its step is at most
+    ``done_step``. Returns uv, the squared distance and the size of the last step (max-norm in uv; ``inf``
+    where a step longer than ``done_step`` was refused: that row has not converged)."""
+    M = len(uv)
     last = torch.zeros_like(uv[:, 0])
+    uv = uv.clone()
     D = _eval_face(Q, uv, 2)
     r = D[:, 0, 0] - p
     f0 = (r * r).sum(-1)
-    for _ in range(iters):
-        xu, xv = D[:, 1, 0], D[:, 0, 1]
-        g = torch.stack([(r * xu).sum(-1), (r * xv).sum(-1)], -1)
+    idx = torch.arange(M, device=uv.device)
+    q, pp, w, Da, ra, fa = Q, p, uv, D, r, f0
+    for it in range(iters):
+        xu, xv = Da[:, 1, 0], Da[:, 0, 1]
+        g = torch.stack([(ra * xu).sum(-1), (ra * xv).sum(-1)], -1)
         ga, gb, gc = (xu * xu).sum(-1), (xu * xv).sum(-1), (xv * xv).sum(-1)
-        fix = ((uv <= 0) & (g > 0)) | ((uv >= 1) & (g < 0))
-        step, pd = _solve2(ga + (r * D[:, 2, 0]).sum(-1), gb + (r * D[:, 1, 1]).sum(-1), gc + (r * D[:, 0, 2]).sum(-1),
-                           g, fix)
+        fix = ((w <= 0) & (g > 0)) | ((w >= 1) & (g < 0))
+        step, pd = _solve2(ga + (ra * Da[:, 2, 0]).sum(-1), gb + (ra * Da[:, 1, 1]).sum(-1),
+                           gc + (ra * Da[:, 0, 2]).sum(-1), g, fix)
         if not bool(pd.all()):
             lam = 1e-10 * (ga + gc) + torch.finfo(ga.dtype).tiny
             s_gn, _ = _solve2(ga + lam, gb, gc + lam, g, fix)
             step = torch.where(pd[:, None], step, s_gn)
-        new = (uv + step).clamp(0, 1)
-        Dn = _eval_face(Q, new, 2)
-        rn = Dn[:, 0, 0] - p
+        new = (w + step).clamp(0, 1)
+        Dn = _eval_face(q, new, 2)
+        rn = Dn[:, 0, 0] - pp
         fn = (rn * rn).sum(-1)
-        ok = fn <= f0
-        last = torch.where(ok, (new - uv).abs().amax(-1), torch.full_like(last, float("inf")))
-        uv = torch.where(ok[:, None], new, uv)
-        D = torch.where(ok[:, None, None, None], Dn, D)
-        r = torch.where(ok[:, None], rn, r)
-        f0 = torch.where(ok, fn, f0)
+        size = (new - w).abs().amax(-1)
+        ok = fn <= fa
+        # A refused step this short is rounding at the minimum, not a failure.
+        lst = torch.where(ok | (size <= done_step), size, torch.full_like(size, float("inf")))
+        w = torch.where(ok[:, None], new, w)
+        Da = torch.where(ok[:, None, None, None], Dn, Da)
+        ra = torch.where(ok[:, None], rn, ra)
+        fa = torch.where(ok, fn, fa)
+        uv[idx], f0[idx], last[idx] = w, fa, lst
+        keep = lst > done_step
+        if it == iters - 1 or not bool(keep.any()):
+            break
+        idx, q, pp, w, Da, ra, fa = idx[keep], q[keep], pp[keep], w[keep], Da[keep], ra[keep], fa[keep]
     return uv, f0, last
+
+
+SLOW_STEP = 2e-3  # SurfaceTracker: a lean Newton step longer than this (in ξ) is followed by a full solve
 
 
 class SurfaceTracker:
@@ -765,8 +781,8 @@ class SurfaceTracker:
     inner solve, which re-projects at every evaluation of its point-to-surface data term.
 
     Starts from an exact projection (``previous``, :func:`project_to_faces`); :meth:`update` takes each
-    point's closest point from its last one by a safeguarded Newton step on its face (solved to convergence
-    where that step was not tiny: the surface moved far since) and continues the
+    point's closest point from its last one by up to ``newton`` safeguarded Newton steps on its face (solved
+    to convergence where the last was not tiny: the surface moved far since) and continues the
     minima that land on an edge shared with other faces onto them (as :func:`project_to_faces` does). No
     global search: exact while no point's closest face moves farther than a neighbour of its last one.
     :meth:`data_term` is the points' weighted squared distance as a differentiable function of the
@@ -775,7 +791,7 @@ class SurfaceTracker:
     """
 
     def __init__(self, mesh: HermiteMesh, points: Tensor, previous: Projection, faces: np.ndarray,
-                 resolution: int = 4, newton: int = 1) -> None:
+                 resolution: int = 4, newton: int = 3) -> None:
         self.mesh = mesh
         self.faces = np.unique(np.asarray(faces, dtype=np.int64).reshape(-1, 2), axis=0)
         self.batch, self.p, self.sub, self.N = _flatten_batch(mesh, points)
@@ -795,11 +811,14 @@ class SurfaceTracker:
             fs = _prepare_faces(mesh, None, self.faces, self.resolution, grid=False)
             F = len(fs.faces)
             Q = fs.Q[self.sub * F + self.row]
-            uv, d2, last = _newton_lean(Q, self.p, self.uv, self.newton)
-            # Newton converges quadratically: after a step of size s the error is ~s², so rows whose step was
-            # below 1e-4 (in ξ) are converged to ~1e-8. Rows with a larger one (the surface moved far since
-            # their last closest point, e.g. after a rejected line-search trial) are solved to convergence.
-            slow = torch.nonzero(last > 1e-4).reshape(-1)
+            uv, d2, last = _newton_lean(Q, self.p, self.uv, self.newton, SLOW_STEP)
+            # Newton converges quadratically: after a step of size s the ξ error is ~κ s² (κ ~ 1), so rows whose
+            # step was below SLOW_STEP = 2e-3 are within ~4e-6 of their minimum in ξ: the squared distance is
+            # stationary there (its error is ~(|x_ξ| e / d)², 1e-8 relative for a 10 mm face and 0.5 mm
+            # residual) and the gradient's relative error ~|x_ξ| e / d ~ 1e-4. Rows with a larger step (the
+            # surface moved far since their last closest point, e.g. a rejected line-search trial) are solved
+            # to convergence.
+            slow = torch.nonzero(last > SLOW_STEP).reshape(-1)
             if slow.numel():
                 uv[slow], d2[slow] = _face_newton(Q[slow], self.p[slow], uv[slow], 50, self.tol)
             touch = torch.nonzero(_touch(uv, 10 * self.tol).any(1)).reshape(-1)
