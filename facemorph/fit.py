@@ -62,11 +62,16 @@ GN_ORDER = 5
 REFACTOR_FLOPS = 5e10
 
 #: Why a fit stopped (``metrics["stop_reason"]``).
+#: A round reuses the previous round's Gauss–Newton factor while no node has moved more than this fraction
+#: of the length scale ℓ since it was built: the normals and the volume term's Jacobian rows then differ by
+#: about that fraction, and L-BFGS absorbs the difference.
+REUSE_MOVE = 0.05
 STOP_REASONS = {
     "decrease": "the predicted remaining decrease fell below decrease_tol",
     "rms_change": "the data RMS changed by less than tol in a round",
     "noise": "the data RMS reached the scan's noise level",
     "max_outer": "max_outer rounds were run",
+    "stopped": "the caller's on_round hook stopped it (e.g. a run's own round budget)",
 }
 
 
@@ -459,6 +464,7 @@ class _Problem:
     normal_dir: int = 2  # the ξ direction normal to the fitted faces (the most common one)
     edge_counts: tuple | None = None  # kept / excluded points beyond the free edge (B,) each
     value_rows: Tensor | None = None  # positions among the free rows of the nodes' positions (label 0)
+    node_rows: Tensor | None = None  # the parameter rows of the nodes' positions (label 0)
     check_dB: Tensor | None = None  # (S, 3, L) first-derivative basis at the inverted-element check's grid
     check_J0: Tensor | None = None  # (E, S) the reference's det J there
 
@@ -467,6 +473,7 @@ class _Problem:
         self.quad_blocks = H if H.dim() == 4 else H[None]
         from . import hermite
 
+        self.node_rows = torch.nonzero(torch.as_tensor(self.ref.param_label, device=self.free.device) == 0).reshape(-1)
         self.value_rows = torch.nonzero(torch.as_tensor(self.ref.param_label, device=self.free.device)[self.free] == 0
                                         ).reshape(-1)
         grid = self.ref.sample_grid(self.opts.check_samples)
@@ -747,20 +754,36 @@ class _Preconditioners:
     of the volume term's rows, the largest part of its cost, run twice as fast."""
 
     def __init__(self, prob: _Problem, u: Tensor, data_blocks: Tensor, active: Tensor) -> None:
+        self.parts: list = [None] * prob.B
+        self.count = [0] * prob.B  # factorizations per subject
+        self.u = u.detach().clone()  # where each subject's factor was built
+        self.kind = ""
+        self.update(prob, u, data_blocks, active)
+
+    def update(self, prob: _Problem, u: Tensor, data_blocks: Tensor, which: Tensor) -> None:
+        """Refactor the subjects ``which`` at ``u`` (the others keep theirs)."""
         from .precondition import factor
 
         dt = torch.float32 if prob.ref.device.type == "cpu" else prob.ref.dtype
-        self.parts: list = [None] * prob.B
         for b in range(prob.B):
-            if not bool(active[b]):
+            if not bool(which[b]):
                 continue
             blocks = data_blocks[b].to(dt) + prob.quad_blocks[min(b, len(prob.quad_blocks) - 1)].to(dt)
             if prob.k_local or prob.k_global:
                 blocks += _volume_gauss_newton(prob.ref, u[b], prob.k_local, prob.k_global, prob.live,
                                                reference=prob.gn_reference, dtype=dt)
             self.parts[b] = factor(prob.opts.preconditioner, prob.pattern, prob.pattern.values(blocks))
+            self.u[b] = u[b].detach()
+            self.count[b] += 1
         kinds = {type(p).__name__ for p in self.parts if p is not None}
         self.kind = ",".join(sorted(kinds))
+
+    def stale(self, prob: _Problem, u: Tensor, active: Tensor) -> Tensor:
+        """``(B,)``: the active subjects whose nodes moved more than :data:`REUSE_MOVE` · ℓ since their
+        factor was built (or that have none)."""
+        move = (u - self.u)[:, prob.node_rows].norm(dim=-1).amax(-1)
+        none = torch.tensor([p is None for p in self.parts], device=u.device)
+        return active & (none | (move > REUSE_MOVE * prob.length))
 
     def apply(self, q: Tensor) -> Tensor:
         out = q.clone()
@@ -909,6 +932,7 @@ def fit_surface(
     dtype: torch.dtype | None = None,
     threads: int | str | None = "auto",
     progress: bool = False,
+    on_round: Callable[[dict, Tensor], bool | None] | None = None,
 ) -> FitResult:
     """Fit ``mesh``'s face group to ``points`` with volume preservation.
 
@@ -930,6 +954,9 @@ def fit_surface(
             device in that dtype; in float32 the preconditioner and the tolerances are float32's too.
         threads: torch and BLAS threads for the fit (see :func:`fit_surfaces`).
         progress: show a progress bar of the rounds (``tqdm.auto``: a widget in a notebook).
+        on_round: called after every round (after ``callback``) with its record and the parameters
+            ``(P, 3)`` it ended at (detached): where to checkpoint. Returning True stops the fit there
+            (``stop_reason`` ``"stopped"``).
 
     Returns:
         a :class:`FitResult` with the fitted mesh (same topology, ids and groups); ``metrics["converged"]``
@@ -954,6 +981,7 @@ def fit_surface(
         dtype=dtype,
         threads=threads,
         progress=progress,
+        on_round=None if on_round is None else (lambda b, rec, u: on_round(rec, u)),
     )
     if isinstance(res, BaseException):
         raise res
@@ -977,6 +1005,7 @@ def fit_surfaces(
     measure_reference: bool = True,
     threads: int | str | None = "auto",
     progress: bool = False,
+    on_round: Callable[[int, dict, Tensor], bool | None] | None = None,
 ) -> list[FitResult | FitError]:
     """Fit one template to B subjects' points as one batched problem (the leading batch dimension of the
     parameters): one projection, one objective evaluation and one inner solver call serve all subjects.
@@ -993,7 +1022,9 @@ def fit_surfaces(
 
     ``threads``: torch and BLAS threads for the fit (:func:`facemorph.threads.resolve`; ``"auto"``: one
     unless the problem is large and cores are free; ``None``: the current settings), restored after.
-    ``progress``: a progress bar of the rounds (``tqdm.auto``).
+    ``progress``: a progress bar of the rounds (``tqdm.auto``). ``on_round(b, record, params)``: called
+    after each subject's round with the parameters ``(P, 3)`` it ended at; True stops that subject (a batch
+    of runs checkpoints every round there and stops each at its own round budget).
 
     Returns:
         one :class:`FitResult` or :class:`FitError` per subject, in order.
@@ -1021,7 +1052,7 @@ def fit_surfaces(
     try:
         with limited(resolve(threads, n_unknowns)):
             return _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, truth, callback,
-                                 initial, device, dtype)
+                                 initial, device, dtype, on_round)
     finally:
         if bar is not None:
             bar.close()
@@ -1057,7 +1088,7 @@ def _landmark_tensors(prob: _Problem, landmarks, p_ref) -> tuple | None:
 
 
 def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, truth, callback, initial, device,
-                  dtype):
+                  dtype, on_round=None):
     """:func:`fit_surfaces` under its thread setting."""
     t_start = time.perf_counter()
     prob, u_start = _prepare(mesh, points, opts, weights, normals, attachments, initial, device, dtype)
@@ -1098,15 +1129,23 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
     with torch.no_grad():
         f_initial = [max(float(sum(v[b] for v in _terms(prob, state, data).values())), 1e-300) for b in range(B)]
     kinds = set()
+    truth0 = [None if t is None else float(t(prob.ref)) for t in truth]  # the reference's material error
     start_eval = None  # fun at the round's start, when the previous round's end test evaluated it
     from .lbfgs import lbfgs
     from .precondition import cost
 
     refactor_ok = prob.ref.device.type != "cpu" or cost(prob.pattern) <= REFACTOR_FLOPS
 
+    pre = None
     for outer in range(opts.max_outer):
         t_it = time.perf_counter()
-        pre = _Preconditioners(prob, state.u, _data_blocks(prob, state.proj, state.w, data), active)
+        counts0 = [0] * B if pre is None else list(pre.count)
+        if pre is None:
+            pre = _Preconditioners(prob, state.u, _data_blocks(prob, state.proj, state.w, data), active)
+        else:  # refactored where the mesh moved since (REUSE_MOVE)
+            stale = pre.stale(prob, state.u, active)
+            if bool(stale.any()):
+                pre.update(prob, state.u, _data_blocks(prob, state.proj, state.w, data), stale)
         kinds.add(pre.kind)
         fun = _objective_fn(prob, data)
         if start_eval is None:
@@ -1135,7 +1174,7 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
         if opts.max_inner > 1 and bool(more.any()):
             u1 = prob.params(x).detach()
             p1 = _expand(prob, data, data.proj) if isinstance(data, _SurfaceData) else state.proj
-            pre = _Preconditioners(prob, u1, _data_blocks(prob, p1, state.w, data), more)
+            pre.update(prob, u1, _data_blocks(prob, p1, state.w, data), more)
             x2, info2 = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
                               active=more, first_step=1.0, precondition=pre.apply, start=info.at_end(),
                               max_step=prob.max_step)
@@ -1210,13 +1249,17 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
                 "inner_converged": bool(info.converged[b]),
                 "predicted_decrease": predicted,
                 "rms_change": rel_change,
+                "rms_round_start": rms_prev,
+                "length_scale_mm": prob.length,
                 "converged": reason is not None,
                 "stop_reason": reason,
                 "preconditioner": pre.kind,
+                "factorizations": pre.count[b] - counts0[b],
                 "time_s": time.perf_counter() - t_it,
             }
             if truth[b] is not None:
                 rec["material_rms"] = float(truth[b](cur))
+                rec["material_rms_initial"] = truth0[b]
             history[b].append(rec)
             log.info(
                 "%sround %d: data RMS %.4g mm, max %.4g, volume %+.4f %%, %d evaluations%s",
@@ -1225,6 +1268,8 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
             )
             if callback is not None:
                 callback(b, rec)
+            if on_round is not None and on_round(b, rec, u_new[b].detach()) and reason is None:
+                reason = "stopped"
             if reason is not None:
                 stop[b] = reason
                 active[b] = False
@@ -1254,7 +1299,7 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
             "min_jacobian": h[-1]["min_jacobian"],
             "iterations": len(h),
             "rounds": len(h),
-            "converged": stop[b] != "max_outer",
+            "converged": stop[b] not in ("max_outer", "stopped"),
             "stop_reason": stop[b],
             "evaluations": sum(r["evaluations"] for r in h),
             "length_scale_mm": prob.length,
@@ -1264,7 +1309,7 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
         if B > 1:
             metrics["batch_size"] = B
         if truth[b] is not None:
-            metrics["material_rms_initial"] = float(truth[b](prob.ref))
+            metrics["material_rms_initial"] = truth0[b]
             metrics["material_rms_final"] = h[-1]["material_rms"]
         if landmarks is not None and landmarks[b] is not None and len(landmarks[b]):
             k = len(landmarks[b])

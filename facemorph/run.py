@@ -25,21 +25,18 @@ directory (default ``runs/<name>-<YYYYmmdd-HHMMSS>``)::
 Missing or malformed inputs (config keys, files, groups, muscles outside the host) are found before the run
 directory is made.
 
-**Rounds and resuming.** A run is a deterministic sequence of ICP rounds. Round k is one call of
-:func:`facemorph.fit.fit_surface` with ``max_outer=1`` that starts from the mesh of round k − 1: it
-projects the data onto that mesh, minimises with a fresh L-BFGS, and returns the next mesh. The checkpoint
-after round k holds that mesh's parameters exactly, so a run that is killed and resumed (``--resume``, or
-:func:`run` with ``resume=True``) performs the same calls on the same numbers as one that was not, and ends
-with the same parameters to the last bit on the same machine and thread count (``tests/test_run.py``
-checks 1e-12); ``--resume`` with a larger
-``fit.max_outer`` continues a finished run as if it had been asked for more rounds from the start. Only
-``fit.max_outer``, ``name`` and ``output.*`` may change on resume; any other difference is an error. The
-ICP stopping rule is fit_surface's (:data:`facemorph.fit.STOP_REASONS`: the predicted remaining decrease, the
-data RMS change or the noise level; ``stop_reason`` in ``metrics.jsonl`` and ``metrics.json`` says which).
-
-Each round is one ``fit_surface`` call with ``max_outer=1`` started from the checkpointed parameters
-(``initial=``) while the original model stays the reference of the volume and smoothing terms, so a run of
-N rounds is ``fit_surface(max_outer=N)`` round by round (``tests/test_fit.py`` checks the equality).
+**Rounds and resuming.** A run is one :func:`facemorph.fit.fit_surface` of ``fit.max_outer`` ICP rounds
+whose ``on_round`` hook checkpoints every round (its parameters exactly, its record) before the round is
+reported. A run that is killed and resumed (``--resume``, or :func:`run` with ``resume=True``) continues with
+``fit_surface(initial=<checkpoint>)`` while the original model stays the reference of the volume and
+smoothing terms: the same objective from the same numbers. What one call keeps between rounds (the
+Gauss–Newton factor, reused while the mesh barely moves; the projections' seeds) the resumed call rebuilds,
+so it ends where an uninterrupted run does to the inner solver's tolerance (``tests/test_run.py``), and a
+run is deterministic on the same machine and thread count. ``--resume`` with a larger ``fit.max_outer``
+continues a finished run as if it had been asked for more rounds from the start. Only ``fit.max_outer``,
+``name`` and ``output.*`` may change on resume; any other difference is an error. The ICP stopping rule is
+fit_surface's (:data:`facemorph.fit.STOP_REASONS`: the predicted remaining decrease, the data RMS change or
+the noise level; ``stop_reason`` in ``metrics.jsonl`` and ``metrics.json`` says which).
 
 **Several subjects.** :func:`run_many` prepares, records and finishes each run exactly as :func:`run` does,
 but computes the rounds of the runs that share a template and a ``fit`` section together, as one batched
@@ -697,7 +694,6 @@ def _rounds(runs: Sequence[_Run], callback: Callable[[int, dict], None] | None) 
     if not runs:
         return errors
     opts: FitOptions = runs[0].cfg.fit
-    one = dataclasses.replace(opts, max_outer=1)
     ref = runs[0].inp.host
     V0 = float(ref.volume())
     truths = []
@@ -708,60 +704,65 @@ def _rounds(runs: Sequence[_Run], callback: Callable[[int, dict], None] | None) 
             target = r.inp.truth.positions(ref, me, mxi)
             fn = (lambda t, me, mxi, target: (lambda m: t.rms(ref, m, me, mxi, target)))(r.inp.truth, me, mxi, target)
         truths.append(fn)
-    while True:
-        act = [i for i, r in enumerate(runs) if r.pending and i not in errors]
-        if not act:
-            return errors
-        recs: dict[int, list[dict]] = {i: [] for i in range(len(act))}
-        # One ICP round from the checkpointed parameters; the original model stays the reference of the
-        # volume and smoothing terms, so the rounds are exactly fit_surface's own multi-round fit.
-        out = fit_surfaces(
-            ref, [runs[i].inp.points for i in act], one,
-            normals=[runs[i].inp.normals for i in act], attachments=[runs[i].inp.attachments for i in act],
-            landmarks=[runs[i].inp.landmarks for i in act],
-            truth=[truths[i] for i in act], callback=lambda b, rec: recs[b].append(rec),
-            initial=[runs[i].params for i in act], device=runs[act[0]].inp.device, dtype=runs[act[0]].inp.dtype,
-            threads=runs[0].cfg.threads,
-        )
-        for b, (i, res) in enumerate(zip(act, out)):
-            r = runs[i]
-            if isinstance(res, FitError):
-                res.history = list(r.history) + list(res.history)
-                errors[i] = res
-                continue
-            k = len(r.history) + 1
-            r.params = res.mesh.params.detach().to("cpu", torch.float64).clone()
-            rec = dict(recs[b][-1])
-            prev = res.metrics["rms_start"]
-            r.converged = bool(res.metrics["converged"])  # the fit's own stopping rule (fit.STOP_REASONS)
-            V = float(ref.with_params(r.params).volume())
-            rec.update({
-                "round": k,
-                "iteration": k,
-                "rms_initial": prev,
-                "material_rms_initial": res.metrics.get("material_rms_initial"),
-                "volume_change_percent_round": rec.get("volume_change_percent"),
-                "volume_change_percent": 100 * (V - V0) / V0,
-                "converged": r.converged,
-                "stop_reason": res.metrics["stop_reason"] if r.converged else None,
-                "length_scale_mm": res.metrics["length_scale_mm"],
-            })
-            if len(act) > 1:
-                rec["batch_size"] = len(act)
-            r.history = r.history + [rec]
-            _checkpoint(r.d / "checkpoint.pt", {
-                "version": CHECKPOINT_VERSION, "round": k, "params": r.params, "history": r.history,
-                "converged": r.converged, "fingerprint": r.fingerprint, "points_sha256": r.inp.digest,
-            })
-            _append_jsonl(r.d / "metrics.jsonl", rec)
-            msg = (f"round {k}/{opts.max_outer}: data RMS {rec['rms']:.4g} mm (max {rec['max']:.4g}), volume "
-                   f"{rec['volume_change_percent']:+.5f} %" + (", converged" if r.converged else ""))
-            if len(runs) == 1:
-                log.info("%s", msg)
-            else:  # several runs share this process's log: each round line goes to its own run.log
-                _log_line(r.d, msg)
-            if callback is not None:
-                callback(i, rec)
+    act = [i for i, r in enumerate(runs) if r.pending]
+    if not act:
+        return errors
+
+    def on_round(b: int, rec: dict, u: Tensor) -> bool:
+        """Record, checkpoint and report run ``act[b]``'s round; True once it has run all its rounds."""
+        i = act[b]
+        r = runs[i]
+        k = len(r.history) + 1
+        r.params = u.detach().to("cpu", torch.float64).clone()
+        rec = dict(rec)
+        r.converged = bool(rec["converged"])  # the fit's own stopping rule (fit.STOP_REASONS)
+        V = float(ref.with_params(r.params).volume())
+        rec.update({
+            "round": k,
+            "iteration": k,
+            "rms_initial": rec.pop("rms_round_start"),
+            "material_rms_initial": rec.get("material_rms_initial"),
+            "volume_change_percent_round": rec.get("volume_change_percent"),
+            "volume_change_percent": 100 * (V - V0) / V0,
+            "converged": r.converged,
+            "stop_reason": rec["stop_reason"] if r.converged else None,
+            "length_scale_mm": rec.get("length_scale_mm"),
+        })
+        if len(act) > 1:
+            rec["batch_size"] = len(act)
+        r.history = r.history + [rec]
+        _checkpoint(r.d / "checkpoint.pt", {
+            "version": CHECKPOINT_VERSION, "round": k, "params": r.params, "history": r.history,
+            "converged": r.converged, "fingerprint": r.fingerprint, "points_sha256": r.inp.digest,
+        })
+        _append_jsonl(r.d / "metrics.jsonl", rec)
+        msg = (f"round {k}/{opts.max_outer}: data RMS {rec['rms']:.4g} mm (max {rec['max']:.4g}), volume "
+               f"{rec['volume_change_percent']:+.5f} %" + (", converged" if r.converged else ""))
+        if len(runs) == 1:
+            log.info("%s", msg)
+        else:  # several runs share this process's log: each round line goes to its own run.log
+            _log_line(r.d, msg)
+        if callback is not None:
+            callback(i, rec)
+        return not r.pending
+
+    # The runs' remaining rounds in one call from their checkpointed parameters (the original model stays
+    # the reference of the volume and smoothing terms); each round is checkpointed in on_round, which stops a
+    # run at its own budget. A resumed run rebuilds what one call keeps between rounds (the preconditioner,
+    # the projections' seeds), so it ends where an uninterrupted one does to the inner solver's tolerance.
+    budget = max(opts.max_outer - len(runs[i].history) for i in act)
+    out = fit_surfaces(
+        ref, [runs[i].inp.points for i in act], dataclasses.replace(opts, max_outer=budget),
+        normals=[runs[i].inp.normals for i in act], attachments=[runs[i].inp.attachments for i in act],
+        landmarks=[runs[i].inp.landmarks for i in act], truth=[truths[i] for i in act], on_round=on_round,
+        initial=[runs[i].params for i in act], device=runs[act[0]].inp.device, dtype=runs[act[0]].inp.dtype,
+        threads=runs[0].cfg.threads,
+    )
+    for b, (i, res) in enumerate(zip(act, out)):
+        if isinstance(res, FitError):
+            res.history = list(runs[i].history)
+            errors[i] = res
+    return errors
 
 
 def _log_line(d: Path, msg: str, level: str = "INFO") -> None:
