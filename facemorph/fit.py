@@ -733,7 +733,7 @@ def _data_blocks(prob: _Problem, proj, w: Tensor, data=None) -> Tensor:
     H = gauss_newton_blocks(prob.ref, proj.elements, proj.xi, _projector_vectors(proj), w, prob.live)
     H = H * (2 / w.sum(-1).clamp_min(1e-300))[:, None, None, None]
     lm = getattr(data, "landmarks", None)
-    return H if lm is None else H + 2 * lm.coupled_hessian()
+    return H if lm is None else lm.add_hessian(prob, H)
 
 
 def _data_form(prob: _Problem, proj, w: Tensor) -> ElementQuadratic:
@@ -868,7 +868,7 @@ def _terms(prob: _Problem, state: _Round, data=None) -> dict[str, Tensor]:
     return {k: v.expand(B) for k, v in out.items()}
 
 
-def _landmark_form(prob: _Problem, state: _Round) -> ElementQuadratic | None:
+def _landmark_form(prob: _Problem, state: _Round) -> "ElementQuadratic | _LandmarkTerm | None":
     """The round's landmark term, relative to the data mean: ``Σ_k w_k ‖x(e_k, ξ_k) − t_k‖² / Σ w_data`` with
     ``w_k`` the data points near landmark k (:class:`Landmarks`) times its robust IRLS weight at the round's
     start. ``None`` without landmarks."""
@@ -887,12 +887,51 @@ def _landmark_form(prob: _Problem, state: _Round) -> ElementQuadratic | None:
         r = ((G @ (x - t)[..., None])[..., 0]).norm(dim=-1)
         w = count * robust_weights(r, prob.opts.landmark_loss, prob.opts.landmark_scale)
     state.lm_weights = w
+    wn = w / state.w.sum(-1).clamp_min(1e-300)[:, None]
+    if prob.opts.data == "surface":
+        return _LandmarkTerm(el, xi, t, G, wn, n)
     q = quadratic_from_points(prob.ref, el, xi, t, w, metric=G, dofs=prob.live)
     form = _per_subject_mean(q, state.w.sum(-1))
-    # The same value, evaluated at the K material points directly (the form's blocks span every element and
-    # serve the Gauss–Newton Hessian; an evaluation needs the landmarks' elements only).
-    form.direct = (el, xi, t, G, w / state.w.sum(-1).clamp_min(1e-300)[:, None])
+    form.direct = (el, xi, t, G, wn)
     return form
+
+
+@dataclass
+class _LandmarkTerm:
+    """The landmark term of a point-to-surface fit: ``Σ_k w_k rₖᵀ G_k rₖ`` with ``rₖ = x(e_k, ξ_k) − t_k``,
+    evaluated at its K material points; its Gauss–Newton blocks are the K landmarks' own (added into the
+    data blocks of their elements), not a form over every element."""
+
+    el: Tensor  # (B, K)
+    xi: Tensor  # (B, K, 3)
+    t: Tensor  # (B, K, 3)
+    G: Tensor  # (B, K, 3, 3): I − n nᵀ
+    w: Tensor  # (B, K), relative to the data's total weight
+    n: Tensor  # (B, K, 3): the skin normals at the landmarks (G's null direction)
+
+    @property
+    def direct(self):
+        return self.el, self.xi, self.t, self.G, self.w
+
+    def __call__(self, ref: HermiteMesh, u: Tensor) -> Tensor:
+        r = (ref.evaluate(self.el, self.xi, params=u) if u.shape[0] > 1 else
+             ref.evaluate(self.el[0], self.xi[0], params=u[0])[None]) - self.t
+        return (self.w * (r * (self.G @ r[..., None])[..., 0]).sum(-1)).sum(-1)
+
+    def add_hessian(self, prob: _Problem, H: Tensor) -> Tensor:
+        """``H`` ``(B, E, 3L, 3L)`` plus the term's Gauss–Newton Hessian (2 Σ w Bᵀ G B) in its elements."""
+        from .objective import _basis
+
+        B_, K = self.el.shape
+        Bs = _basis(prob.ref, self.xi.reshape(-1, 3), [(0, 0, 0)], prob.live)[:, 0].to(H)  # (B·K, L)
+        L = Bs.shape[-1]
+        # G = I − n nᵀ in the coupled rows (l, c): (B ⊗ I)ᵀ G (B ⊗ I) = (Bᵀ B) ⊗ G
+        Gk = self.G.reshape(-1, 3, 3).to(H) * (2 * self.w.reshape(-1, 1, 1).to(H))
+        outer = Bs[:, :, None] * Bs[:, None, :]  # (B·K, L, L)
+        blocks = (outer[:, :, None, :, None] * Gk[:, None, :, None, :]).reshape(-1, 3 * L, 3 * L)
+        flat = H.reshape(B_ * H.shape[1], 3 * L, 3 * L)
+        key = (self.el + torch.arange(B_, device=H.device)[:, None] * H.shape[1]).reshape(-1)
+        return flat.index_add(0, key, blocks).reshape(H.shape)
 
 
 def _landmark_value(prob: _Problem, lm: ElementQuadratic, u: Tensor) -> Tensor:
