@@ -25,3 +25,6 @@ fit:
   max_outer: 8
 transfer:
   outside: error           # every fsaverage muscle embeds inside the host
+output:
+  dir: runs/real_scan      # scripts/demo.sh's run directory, replaced on a rerun
+  overwrite: true

@@ -1282,4 +1282,7 @@ def cli_fit(args) -> int:
           + f", data RMS {f['rms_initial']:.4g} -> {f['rms_final']:.4g} mm, volume change "
           f"{f['volume_change_percent']:+.2g} %, {result.metrics['time_s']:.1f} s")
     print(result.table(), end="")
+    lm = landmark_markdown(result.metrics)
+    if lm:
+        print("\n" + lm, end="")
     return 0
