@@ -764,6 +764,25 @@ def _changed_inputs(old: Mapping | None, new: Mapping, old_run: Mapping | None, 
     return out
 
 
+#: Run-config keys whose change alone lets a subject resume from its checkpoint (run.RESUMABLE_KEYS).
+_STOPPING_KEYS = ("fit.max_outer", "fit.tol", "fit.decrease_tol")
+
+
+def _stopping_only(old: Mapping | None, new: Mapping, old_run: Mapping | None, new_run: Mapping) -> list[str] | None:
+    """The changed run-config keys when every change between two records is one of :data:`_STOPPING_KEYS`
+    (in the batch's run config or the subject's overrides) and the inputs are the same; else None."""
+    if not old or old_run is None:
+        return None
+    if any(c != "config changed" and not c.startswith("config changed (") for c in
+           _changed_inputs(old, new, old_run, new_run)):
+        return None
+    keys = {k for k in set(old_run) | set(new_run) if old_run.get(k) != new_run.get(k)}
+    oo, no = old.get("overrides") or {}, new.get("overrides") or {}
+    keys |= {k for k in set(oo) | set(no) if oo.get(k) != no.get(k)}
+    keys -= {"output.dir", "output.overwrite"}
+    return sorted(keys) if keys and keys <= set(_STOPPING_KEYS) else None
+
+
 def _checkpoint_round(run_dir: Path) -> int | None:
     ck = run_dir / "checkpoint.pt"
     if not ck.is_file():
@@ -795,6 +814,16 @@ def _decide(item: _Item, prev: Mapping | None, prev_run: Mapping | None, run_fp:
         return
     status = prev.get("status")
     changed = _changed_inputs(prev.get("inputs"), item.inputs, prev_run, run_fp)
+    keys = _stopping_only(prev.get("inputs"), item.inputs, prev_run, run_fp) if changed else None
+    if keys and status in ("done", "running", "interrupted", "pending") and not no_resume:
+        # Only the round budget or the stopping tolerances changed: the run goes on from its checkpoint (a
+        # finished one too: it continues if it has not converged under the new settings).
+        r = _checkpoint_round(d)
+        if r is not None and not (d / "FAILED").exists():
+            shown = ", ".join(f"{k} {prev_run.get(k)!r} -> {run_fp.get(k)!r}" if prev_run and k in run_fp else k
+                              for k in keys)
+            item.action, item.reason = "resume", f"{status}; only {shown} changed; resuming its checkpoint (round {r})"
+            return
     if status == "done":
         if changed:
             item.action, item.reason = "run", "inputs changed: " + ", ".join(changed)
@@ -1654,6 +1683,38 @@ def _population(plan: Plan, state: dict) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------ CLI
+def format_summary(out: Path, limit: int = 50) -> str:
+    """The batch's end table (from ``summary.json``): per subject its status, what this invocation did,
+    rounds, data RMS before and after, landmark RMS after the fit, volume change and run time; the first
+    ``limit`` subjects, then a count of the rest (all are in ``summary.csv``)."""
+    try:
+        summary = json.loads((Path(out) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return ""
+
+    def f(v, nd=3):
+        return "—" if v is None or v == "" else (f"{v:.{nd}g}" if isinstance(v, (int, float)) else str(v))
+
+    head = ["subject", "status", "rounds", "data RMS (mm)", "landmark RMS (mm)", "volume (%)", "time (s)"]
+    rows = []
+    for r in summary.get("subjects", [])[:limit]:
+        rounds = r.get("rounds")
+        conv = "" if rounds in (None, "") else ("" if r.get("converged") else " (not converged)")
+        rms = "—" if r.get("rms_final") in (None, "") else f"{f(r.get('rms_initial'))} → {f(r.get('rms_final'))}"
+        status = str(r.get("status", ""))
+        if r.get("resumed_from_round"):
+            status += f" (resumed after {r['resumed_from_round']})"
+        rows.append([str(r.get("id")), status, f(rounds) + conv, rms, f(r.get("landmarks.rms_after_fit")),
+                     f(r.get("volume_change_percent"), 2), f(r.get("run_time_s") or r.get("time_s"), 3)])
+    w = [max(len(h), *(len(x[i]) for x in rows)) if rows else len(h) for i, h in enumerate(head)]
+    lines = ["  ".join(h.ljust(w[i]) for i, h in enumerate(head)).rstrip()]
+    lines += ["  ".join(c.ljust(w[i]) for i, c in enumerate(x)).rstrip() for x in rows]
+    more = len(summary.get("subjects", [])) - limit
+    if more > 0:
+        lines.append(f"... and {more} more (summary.csv)")
+    return "\n".join(lines) + "\n"
+
+
 def cli_batch(args) -> int:
     """``facemorph batch CONFIG [key=value ...] [--dry-run] [-q | -v]`` (see :mod:`facemorph.cli`)."""
     quiet = bool(getattr(args, "quiet", False))
@@ -1671,6 +1732,7 @@ def cli_batch(args) -> int:
     print(f"{res.output}: {c['done']} done ({len(res.skipped)} skipped as up to date), {c['failed']} failed"
           + (f", {c['interrupted']} interrupted" if c.get("interrupted") else "")
           + f"; summary {res.output / 'summary.csv'}")
+    print(format_summary(res.output), end="")
     for sid, err in res.failed.items():
         print(f"  failed {sid}: {_one_line(str(err.get('type', 'error')) + ': ' + str(err.get('message', '')), 200)}")
     pop = res.state.get("population") or {}

@@ -33,8 +33,10 @@ smoothing terms: the same objective from the same numbers. What one call keeps b
 Gauss–Newton factor, reused while the mesh barely moves; the projections' seeds) the resumed call rebuilds,
 so it ends where an uninterrupted run does to the inner solver's tolerance (``tests/test_run.py``), and a
 run is deterministic on the same machine and thread count. ``--resume`` with a larger ``fit.max_outer``
-continues a finished run as if it had been asked for more rounds from the start. Only ``fit.max_outer``,
-``name`` and ``output.*`` may change on resume; any other difference is an error. The ICP stopping rule is
+continues a finished run as if it had been asked for more rounds from the start, and tighter ``fit.tol`` /
+``fit.decrease_tol`` continue one that has converged only under the old ones (its last round's record
+decides). Only those, ``name`` and ``output.*`` may change on resume (:data:`RESUMABLE_KEYS`); any other
+difference is an error. The ICP stopping rule is
 fit_surface's (:data:`facemorph.fit.STOP_REASONS`: the predicted remaining decrease, the data RMS change or
 the noise level; ``stop_reason`` in ``metrics.jsonl`` and ``metrics.json`` says which).
 
@@ -1036,7 +1038,7 @@ def _begin(cfg: RunConfig, run_dir, resume: bool, runlog: "_RunLog", t0: float) 
         if diff:
             shown = "; ".join(f"{k}: {old.get(k)!r} in the run, {now.get(k)!r} now" for k in diff[:6])
             raise ConfigError(f"--resume {d}: the config differs from the checkpointed run ({shown}); only "
-                              "fit.max_outer, name and output.* may change")
+                              "fit.max_outer, fit.tol, fit.decrease_tol, name and output.* may change")
         if ck["points_sha256"] != inp.digest:
             raise ConfigError(f"--resume {d}: the data points differ from the checkpointed run's (scan file changed?)")
         if ck["round"] > cfg.fit.max_outer:
@@ -1047,6 +1049,8 @@ def _begin(cfg: RunConfig, run_dir, resume: bool, runlog: "_RunLog", t0: float) 
             raise ConfigError(f"--resume {d}: checkpoint parameters {tuple(params.shape)} do not fit the host "
                               f"{tuple(inp.host.params.shape)}")
         history, converged, resumed_from = list(ck["history"]), bool(ck["converged"]), int(ck["round"])
+        if history:  # the stopping tolerances may have changed: converged as the last round says under them
+            converged = _converged_under(history[-1], cfg.fit, converged)
     if not resume and d.exists():
         shutil.rmtree(d)  # only a facemorph run dir with output.overwrite gets here (see _choose_run_dir)
     d.mkdir(parents=True, exist_ok=True)
@@ -1068,6 +1072,18 @@ def _begin(cfg: RunConfig, run_dir, resume: bool, runlog: "_RunLog", t0: float) 
     log.info("model %s: %r; %d muscles %s", inp.model_source, inp.host, len(inp.muscles), list(inp.muscles))
     log.info("data: %s, %d points", inp.scan_source, len(inp.points))
     return _Run(cfg, inp, d, fingerprint, params, history, converged, resumed_from, t0)
+
+
+def _converged_under(rec: Mapping, opts: FitOptions, stored: bool) -> bool:
+    """Whether a round's record meets the stopping rule of ``opts`` (fit.STOP_REASONS: the predicted
+    remaining decrease, the noise level, the RMS change); ``stored`` where the record lacks the values."""
+    if rec.get("predicted_decrease") is None or rec.get("rms_change") is None:
+        return stored
+    if stored and rec.get("stop_reason") not in (None, "decrease", "rms_change", "noise"):
+        return stored
+    return bool(rec["predicted_decrease"] <= opts.decrease_tol
+                or (opts.noise is not None and rec["rms"] <= opts.noise)
+                or rec["rms_change"] <= opts.tol)
 
 
 def _write_registered_scan(cfg: RunConfig, inp: Inputs, d: Path) -> None:

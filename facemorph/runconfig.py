@@ -259,8 +259,10 @@ PATH_KEYS = (
 #: Values of ``registration.model_landmarks`` that are not paths.
 _LANDMARK_WORDS = ("auto", "markers", "model")
 
-#: Keys that may differ between a checkpointed run and its ``--resume`` (everything else must match).
-RESUMABLE_KEYS = ("fit.max_outer", "output.", "name")
+#: Keys that may differ between a checkpointed run and its ``--resume`` (everything else must match): the
+#: round budget and the stopping tolerances (a resumed run re-decides from its last round whether it has
+#: converged under them), where to write, and the name.
+RESUMABLE_KEYS = ("fit.max_outer", "fit.tol", "fit.decrease_tol", "output.", "name")
 
 _SECTIONS: dict[str, type] = {
     "model": ModelConfig,

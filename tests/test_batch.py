@@ -430,3 +430,49 @@ def test_population_config_on_real_geometry(tmp_path):
     if callable(getattr(pop, "summarize", None)):
         assert st["population"]["ran"] is True, st["population"]
         assert (out / "population").is_dir()
+
+
+def test_a_larger_max_outer_resumes_each_subject_from_its_checkpoint(first, tmp_path, capsys):
+    """Only the round budget changed: every finished subject goes on from its checkpoint (the dry run says
+    so), and ends where a batch asked for the larger budget from the start does."""
+    cfg = make_workspace(tmp_path / "ws", n=3, bad=())
+    out = tmp_path / "ws" / "out"
+    assert batch(cfg, f"output={out}", "run.fit.tol=0", "run.fit.decrease_tol=0", "workers=1", "-q") == 0
+    capsys.readouterr()
+    assert batch(cfg, f"output={out}", "run.fit.max_outer=3", "run.fit.tol=0", "run.fit.decrease_tol=0",
+                 "--dry-run") == 0
+    plan = capsys.readouterr().out
+    lines = {ln.split()[1]: ln for ln in plan.splitlines() if ln.startswith("  ")}
+    for sid in ("s01", "s02", "s03"):
+        assert lines[sid].split()[0] == "resume" and "fit.max_outer 2 -> 3" in lines[sid], lines[sid]
+        assert "resuming its checkpoint (round 2)" in lines[sid]
+    capsys.readouterr()
+    assert batch(cfg, f"output={out}", "run.fit.max_outer=3", "run.fit.tol=0", "run.fit.decrease_tol=0",
+                 "workers=1") == 0
+    table = [ln.split() for ln in capsys.readouterr().out.splitlines()]  # the end table, a row a subject
+    assert ["subject", "status", "rounds"] == table[1][:3]
+    assert [r[:5] for r in table[2:5]] == [[sid, "done", "(resumed", "after", "2)"] for sid in ("s01", "s02", "s03")]
+    st = state(out)
+    for sid in ("s01", "s02", "s03"):
+        rec = st["subjects"][sid]
+        m = json.loads((out / "subjects" / sid / "metrics.json").read_text())
+        assert rec["action"] == "resumed" and m["resumed_from_round"] is not None, sid
+        rounds = [json.loads(x)["round"] for x in (out / "subjects" / sid / "metrics.jsonl").read_text().splitlines()]
+        assert rounds == list(range(1, len(rounds) + 1)) and len(rounds) == 3, (sid, rounds)
+    # the same batch asked for three rounds from the start
+    from facemorph.io.exformat import read_ex
+
+    out3 = tmp_path / "ws" / "out3"
+    assert batch(cfg, f"output={out3}", "run.fit.max_outer=3", "run.fit.tol=0", "run.fit.decrease_tol=0",
+                 "workers=1", "-q") == 0
+    for sid in ("s01", "s02", "s03"):
+        a, b = (read_ex(o / "subjects" / sid / "host.exf") for o in (out, out3))
+        gap = float((a.evaluate(*_grid(a)) - b.evaluate(*_grid(b))).norm(dim=-1).max())
+        assert gap <= 1e-3  # measured 0 to 3e-5 mm: a resumed fit rebuilds its preconditioner
+
+
+def _grid(mesh):
+    g = torch.linspace(0, 1, 3, dtype=mesh.dtype)
+    xi = torch.cartesian_prod(g, g, g)
+    el = torch.arange(mesh.n_elements).repeat_interleave(len(xi))
+    return el, xi.repeat(mesh.n_elements, 1)
