@@ -984,6 +984,21 @@ def _stopper(lock_file: str | None, token: str, parent: int | None = None) -> Ca
     return check
 
 
+def _with_lines(callback: Callable[[dict], None], sid: str | None) -> Callable[[dict], None]:
+    """``callback``, printing each round's line (:func:`facemorph.run.round_line`) on stderr first when a
+    subject id is given."""
+    if sid is None:
+        return callback
+
+    def show(rec: dict) -> None:
+        from .run import round_line
+
+        print(f"subject {sid}: {round_line(rec)}", file=sys.stderr, flush=True)
+        callback(rec)
+
+    return show
+
+
 def _finished(sid: str, t0: float, started: str, result=None, exc: BaseException | None = None,
               interrupted: bool = False) -> dict:
     rec: dict[str, Any] = {"id": sid, "started": started, "finished": _now(), "time_s": time.perf_counter() - t0,
@@ -1010,7 +1025,8 @@ def _run_group(task: dict) -> list[dict]:
     if len(subjects) == 1 and not task.get("batched"):
         s = subjects[0]
         t0, started = time.perf_counter(), _now()
-        stop = _stopper(task.get("lock_file"), task["token"], task.get("parent_pid"))
+        stop = _with_lines(_stopper(task.get("lock_file"), task["token"], task.get("parent_pid")),
+                           s["id"] if task.get("lines") else None)
         try:
             try:
                 result = run_mod.run(task["config"], s["overrides"], run_dir=s["run_dir"], resume=s["resume"],
@@ -1033,8 +1049,9 @@ def _run_group(task: dict) -> list[dict]:
     try:
         configs = [with_overrides(task["config"], s["overrides"]) for s in subjects]
         dirs = [Path(s["run_dir"]) for s in subjects]
+        shown = [_with_lines(stop, s["id"] if task.get("lines") else None) for s in subjects]
         results = list(run_mod.run_many(configs, dirs, resume=[bool(s["resume"]) for s in subjects],
-                                        callback=lambda _i, rec: stop(rec)))
+                                        callback=lambda i, rec: shown[i](rec)))
         if len(results) != len(subjects):
             raise RuntimeError(f"run_many returned {len(results)} results for {len(subjects)} subjects")
         for i, (s, r) in enumerate(zip(subjects, results)):
@@ -1405,6 +1422,9 @@ def _execute(plan: Plan, progress: bool, lock: _Lock) -> BatchResult:
     todo = [it for it in plan.items if it.action != "skip"]
     bar = tqdm(total=len(plan.items), initial=len(plan.items) - len(todo), desc="batch", unit="subject",
                file=sys.stderr, disable=None if progress else True, dynamic_ncols=True, leave=False)
+    # Without a terminal (nohup, SLURM, a notebook's !facemorph) a line a round per subject (printed by the
+    # workers, whose stderr is the batch's) and a line a finished subject, instead of the bar.
+    lines = bool(progress) and not sys.stderr.isatty()
     ran: list[str] = []
     interrupted = False
     executor = None
@@ -1436,6 +1456,9 @@ def _execute(plan: Plan, progress: bool, lock: _Lock) -> BatchResult:
         ran.append(sid)
         bar.update(1)
         cts = _state_counts(subjects)
+        if lines:
+            print(f"batch: subject {sid} {r['status']} ({cts['done'] + cts['failed']}/{len(plan.items)})",
+                  file=sys.stderr, flush=True)
         bar.set_postfix(done=cts["done"], failed=cts["failed"], refresh=False)
 
     signals = _Signals()
@@ -1470,7 +1493,7 @@ def _execute(plan: Plan, progress: bool, lock: _Lock) -> BatchResult:
                         task = {
                             "config": plan.run_config, "threads": bc.threads, "token": lock.token,
                             "lock_file": str(lock.path), "batched": B > 1,
-                            "parent_pid": os.getpid() if bc.executor == "local" else None,
+                            "parent_pid": os.getpid() if bc.executor == "local" else None, "lines": lines,
                             "subjects": [{"id": it.subject.id, "overrides": it.overrides, "run_dir": str(it.run_dir),
                                           "resume": it.action == "resume"} for it in ready],
                         }

@@ -388,7 +388,7 @@ def _cmd_population(args) -> int:
     if args.population_command == "make":
         manifest = population.make_subjects(args.output, n=args.subjects, seed=args.seed,
                                             max_points=None if args.max_points == 0 else args.max_points,
-                                            corrupt=tuple(args.corrupt or ()))
+                                            corrupt=tuple(args.corrupt or ()), progress=not getattr(args, "quiet", False))
         print(f"wrote {manifest} ({args.subjects} subjects; provenance in {manifest.parent / 'subjects.json'})")
         return 0
     s = population.summarize_batch(args.batch_dir, args.output, modes=args.modes, figure=not args.no_figure,
@@ -572,6 +572,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("output", metavar="OUT", help="output folder (sNN.ply, sNN.csv, subjects.json, subjects.csv)")
     r.add_argument("--subjects", type=int, default=6, metavar="N", help="number of subjects (default 6)")
     r.add_argument("--seed", type=int, default=0, help="random seed of the deformation parameters (default 0)")
+    r.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress (a bar on a terminal, else a line a subject on stderr)")
     r.add_argument("--max-points", type=int, default=20000, metavar="M",
                    help="scans with more vertices become point clouds of M vertices (default 20000; 0: keep all)")
     r.add_argument("--corrupt", nargs="+", metavar="ID", default=None,

@@ -359,6 +359,25 @@ def _truncate(path: Path) -> dict:
     return {"kind": "truncated binary PLY", "bytes_kept": int(keep), "bytes_full": int(len(raw))}
 
 
+def _progress(items: Sequence, desc: str, on: bool):
+    """``items``, with a bar on stderr when it is a terminal and a line an item when it is not (nohup,
+    SLURM, a notebook's ``!facemorph``); silent unless ``on``."""
+    import sys
+
+    if not on:
+        yield from items
+        return
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        yield from tqdm(items, desc=desc, unit="subject", file=sys.stderr, leave=False, dynamic_ncols=True)
+        return
+    for k, it in enumerate(items):
+        print(f"{desc}: {k + 1}/{len(items)} {it['id'] if isinstance(it, Mapping) and 'id' in it else ''}".rstrip(),
+              file=sys.stderr, flush=True)
+        yield it
+
+
 def make_subjects(
     out_dir,
     n: int = 6,
@@ -367,6 +386,7 @@ def make_subjects(
     max_points: int | None = 20000,
     corrupt: Sequence[str] = (),
     sources: Sequence[str] | None = None,
+    progress: bool = False,
 ) -> Path:
     """Write ``n`` subjects (scans + landmarks) made from real geometry under known deformations (see the module
     notes) into ``out_dir`` and return the manifest ``out_dir/subjects.csv``.
@@ -414,7 +434,7 @@ def make_subjects(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     records, frames, descriptions = [], {}, {}
-    for p in plan:
+    for p in _progress(plan, "population", progress):
         src = source_geometry(p["source"])
         frame = face_frame(src.landmarks)
         frames[p["source"]] = {"origin": frame["origin"].tolist(), "axes": frame["axes"].tolist()}

@@ -476,3 +476,18 @@ def _grid(mesh):
     xi = torch.cartesian_prod(g, g, g)
     el = torch.arange(mesh.n_elements).repeat_interleave(len(xi))
     return el, xi.repeat(mesh.n_elements, 1)
+
+
+def test_without_a_terminal_a_batch_logs_a_line_a_round_per_subject(tmp_path):
+    cfg = make_workspace(tmp_path / "ws", n=2, bad=())
+    out = tmp_path / "ws" / "out"
+    p = subprocess.run([sys.executable, "-m", "facemorph", "batch", str(cfg), f"output={out}", "workers=1"],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    err = p.stderr.splitlines()
+    for sid in ("s01", "s02"):
+        assert any(ln.startswith(f"subject {sid}: round 1") for ln in err), p.stderr
+        assert any(ln.startswith(f"batch: subject {sid} done") for ln in err), p.stderr
+    q = subprocess.run([sys.executable, "-m", "facemorph", "batch", str(cfg), f"output={tmp_path / 'q'}", "workers=1",
+                        "-q"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert q.returncode == 0 and "round" not in q.stderr, q.stderr
