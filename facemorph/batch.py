@@ -84,7 +84,6 @@ import logging
 import os
 import re
 import secrets
-import shutil
 import signal
 import socket
 import sys
@@ -98,9 +97,10 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import yaml
 
-from .config import ConfigError, apply_overrides, parse_overrides
+from .config import ConfigError, _Lined, apply_overrides, load_yaml, parse_overrides
 from .errors import FileFormatError, MissingDependencyError
 from .io.atomic import atomic_write_text, json_safe
+from .rundir import DirLock, foreign_files, mark, prepare_dir
 from .runconfig import expand_path, expand_path_value
 
 __all__ = [
@@ -189,53 +189,9 @@ class BatchConfig:
         return self.where.get(key) or self.source or "batch config"
 
 
-class _Lined(dict):
-    """A YAML mapping that remembers its line and its keys' lines (1-based)."""
-
-    line: int | None = None
-    lines: dict
-
-
-class _LineLoader(yaml.SafeLoader):
-    """PyYAML's safe loader, with mappings that remember their lines (:class:`_Lined`)."""
-
-
-def _construct_map(loader, node):
-    data = _Lined()
-    data.line = node.start_mark.line + 1
-    data.lines = {}
-    yield data
-    loader.flatten_mapping(node)
-    for key_node, value_node in node.value:
-        key = loader.construct_object(key_node, deep=True)
-        try:
-            hash(key)
-        except TypeError:
-            raise ConfigError(f"line {key_node.start_mark.line + 1}: a mapping key must be a scalar") from None
-        data[key] = loader.construct_object(value_node, deep=True)
-        data.lines[key] = key_node.start_mark.line + 1
-
-
-_LineLoader.add_constructor("tag:yaml.org,2002:map", _construct_map)
-
-
 def _read_yaml(path: Path, what: str) -> Any:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileNotFoundError(2, f"no such {what}", str(path)) from None
-    except (IsADirectoryError, UnicodeDecodeError) as exc:
-        raise FileFormatError(path, None, f"cannot read the {what}: {exc}") from None
-    try:
-        return yaml.load(text, Loader=_LineLoader)  # noqa: S506 - a SafeLoader subclass
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise FileFormatError(path, mark.line + 1 if mark is not None else None,
-                              f"not valid YAML: {getattr(exc, 'problem', None) or exc}") from None
-    except ConfigError as exc:
-        raise FileFormatError(path, None, str(exc)) from None
-
-
+    """A YAML file as plain data whose mappings know their lines (:func:`facemorph.config.load_yaml`)."""
+    return load_yaml(path, what)
 
 
 def _unknown_key(key: str, known: Sequence[str], where: str, what: str = "key") -> ConfigError:
@@ -1190,56 +1146,6 @@ class _BatchLog:
         self.logger.propagate = self.saved[1]
 
 
-class _Lock:
-    """``OUTPUT/.batch.lock``: one batch at a time in a directory (a lock of a dead process is taken over)."""
-
-    def __init__(self, out: Path) -> None:
-        self.path = out / ".batch.lock"
-        self.token = secrets.token_hex(8)
-        me = {"pid": os.getpid(), "host": socket.gethostname(), "started": _now(), "token": self.token}
-        for _ in range(2):
-            try:
-                fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-            except FileExistsError:
-                try:
-                    other = json.loads(self.path.read_text(encoding="utf-8"))
-                except (OSError, ValueError):
-                    other = {}
-                if other.get("host") == me["host"] and _alive(other.get("pid")):
-                    raise ConfigError(f"{out}: another facemorph batch (pid {other.get('pid')}, started "
-                                      f"{other.get('started')}) is using this directory") from None
-                if other.get("host") not in (None, me["host"]):
-                    raise ConfigError(f"{out}: a facemorph batch on host {other.get('host')} (pid {other.get('pid')}) "
-                                      f"holds {self.path}; remove it if that batch is gone") from None
-                self.path.unlink(missing_ok=True)
-                continue
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                json.dump(me, fh)
-                fh.flush()
-                os.fsync(fh.fileno())
-            return
-        raise ConfigError(f"{out}: cannot take the batch lock {self.path}")
-
-    def release(self) -> None:
-        try:
-            if json.loads(self.path.read_text(encoding="utf-8")).get("token") == self.token:
-                self.path.unlink()
-        except (OSError, ValueError):
-            pass
-
-
-def _alive(pid) -> bool:
-    if not isinstance(pid, int) or pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 class _Signals:
     """While the batch runs (in the main thread), Ctrl-C and SIGTERM set ``requested``; the batch loop checks
     it at safe points (never in the middle of its bookkeeping), stops and raises KeyboardInterrupt."""
@@ -1275,16 +1181,12 @@ def _write_state(out: Path, state: dict) -> None:
 
 
 def _clean_run_dir(d: Path) -> str | None:
-    """Empty a subject directory before a fresh run; None, or why it cannot (not a facemorph run directory)."""
-    if not d.exists():
-        return None
-    if not d.is_dir():
-        return f"{d} exists and is not a directory"
-    names = {p.name for p in d.iterdir() if not _is_temp(p.name)}
-    ours = (d / "config.resolved.yaml").exists() or (d / "checkpoint.pt").exists() or names <= {"ERROR.json", "run.log"}
-    if not ours:
-        return f"{d} exists and is not a facemorph run directory; refusing to replace it"
-    shutil.rmtree(d)
+    """Make a subject directory ready for a fresh run (:func:`facemorph.rundir.prepare_dir`: marked, facemorph's
+    earlier outputs removed, nothing else touched); None, or why it cannot (not a facemorph run directory)."""
+    try:
+        prepare_dir(d, replace=True, what="subject directory")
+    except ConfigError as exc:
+        return str(exc)
     return None
 
 
@@ -1321,7 +1223,7 @@ def run_batch(
     plan = plan_batch(config, overrides)
     out = plan.output
     out.mkdir(parents=True, exist_ok=True)
-    lock = _Lock(out)
+    lock = DirLock(out / ".batch.lock", "batch")
     blog = _BatchLog(out / "batch.log")
     try:
         return _execute(plan, progress, lock)
@@ -1330,7 +1232,7 @@ def run_batch(
         lock.release()  # runs of this batch still going anywhere stop after their current round
 
 
-def _execute(plan: Plan, progress: bool, lock: _Lock) -> BatchResult:
+def _execute(plan: Plan, progress: bool, lock: DirLock) -> BatchResult:
     from tqdm import tqdm
 
     bc, out = plan.config, plan.output
@@ -1395,9 +1297,11 @@ def _execute(plan: Plan, progress: bool, lock: _Lock) -> BatchResult:
             r.pop("outputs", None)
         if r["status"] == "failed":
             err = r["error"]
-            it.run_dir.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(it.run_dir / "ERROR.json", json.dumps(json_safe(
-                {"id": sid, "status": "failed", "time": r.get("finished"), "host": r.get("host"), **err}), indent=1) + "\n")
+            if not (it.run_dir.exists() and foreign_files(it.run_dir)):  # never write into a user's folder
+                mark(it.run_dir)
+                atomic_write_text(it.run_dir / "ERROR.json", json.dumps(json_safe(
+                    {"id": sid, "status": "failed", "time": r.get("finished"), "host": r.get("host"), **err}),
+                    indent=1) + "\n")
             log.error("subject %s failed: %s: %s", sid, err["type"], _one_line(err["message"]))
         elif r["status"] == "done":
             log.info("subject %s done in %.1f s%s", sid, r.get("time_s", 0.0),

@@ -25,21 +25,23 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 import traceback
 from pathlib import Path
 from typing import Sequence
 
 from . import __version__
-from .errors import FacemorphError, FileFormatError
+from .errors import FacemorphError, FileFormatError, InvertedElementError
 from .io.atomic import json_safe
 
 __all__ = ["main", "build_parser"]
 
 log = logging.getLogger("facemorph")
 
-#: Input-caused errors: exit code 2 with a one-line message.
-_USER_ERRORS = (FacemorphError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+#: Input- or environment-caused errors: exit code 2 with a one-line message (any OSError: a missing file, a
+#: folder in the way, no permission, a full disk).
+_USER_ERRORS = (FacemorphError, OSError)
 
 _EX_OUT = (".exf", ".ex")
 
@@ -111,8 +113,7 @@ def _cmd_info(args) -> int:
 
 
 def _cmd_convert(args) -> int:
-    if args.resolution is not None and args.resolution < 1:
-        raise FileFormatError(args.output, None, f"--resolution must be >= 1, got {args.resolution}")
+    _check_output(args.output, what="OUT")
     mesh = _read(args.input, args.field)
     out = _write(mesh, args.output, args.field, args.group, args.resolution)
     log.info("wrote %s", out)
@@ -122,12 +123,16 @@ def _cmd_convert(args) -> int:
 
 def _cmd_example(args) -> int:
     from . import builders
+    from .resources import check_memory, mesh_memory
 
+    _check_output(args.output)
+    shape = tuple(args.shape) if args.shape else ((8, 6, 1) if args.kind == "shell" else (2, 2, 2))
+    n = math.prod(shape)
+    check_memory(mesh_memory(n), f"example {args.kind} --shape {' '.join(map(str, shape))} ({n:.4g} elements)",
+                 "give a smaller --shape")
     if args.kind == "shell":
-        shape = tuple(args.shape) if args.shape else (8, 6, 1)
         mesh = builders.shell_mesh(shape)
     else:
-        shape = tuple(args.shape) if args.shape else (2, 2, 2)
         mesh = builders.box_mesh(shape, size=tuple(args.size))
     out = _write(mesh, args.output, args.field)
     print(f"wrote {out} ({mesh.n_elements} elements, {mesh.n_nodes} nodes)")
@@ -141,6 +146,11 @@ def _cmd_register(args) -> int:
     from .io.scans import read_scan, write_scan
     from .registration import RegistrationOptions, register
 
+    from .io.scans import SCAN_SUFFIXES
+
+    _check_output(args.output, (".json",))
+    if args.apply:
+        _check_output(args.apply, SCAN_SUFFIXES, what="--apply")
     scan = read_scan(args.scan, units=args.units)
     scan_lms = read_landmarks(args.scan_landmarks, scale=scan.scale)  # in the scan file's units
     if Path(args.model).suffix.lower() in EX_SUFFIXES:
@@ -241,7 +251,7 @@ def _cmd_fit_surface(args) -> int:
     overrides = parse_overrides(args.overrides)
     if args.group is not None:
         overrides["group"] = args.group
-    options = apply_overrides(FitOptions(), overrides)
+    options = apply_overrides(FitOptions(), overrides, where="command line")
     resolve(args.threads)  # a bad --threads is an error before any work
     _check_output(args.output)
     mesh = _read(args.mesh, args.field)
@@ -283,21 +293,29 @@ def _cmd_fit_surface(args) -> int:
     return 0
 
 
-def _check_output(path: str) -> None:
-    """An output path facemorph can write (checked before any work): a known suffix, not a directory, its
-    folder not a file."""
+def _check_output(path: str, suffixes: Sequence[str] | None = None, what: str = "-o") -> None:
+    """An output path facemorph can write (checked before any work): a known suffix, not a directory, no file
+    where a folder above it should be."""
+    from .io.atomic import check_writable
     from .io.meshes import EXPORT_FORMATS
 
     p = Path(path)
     if p.is_dir():
-        raise FacemorphError(f"{p}: is a directory; give a file name for the output")
-    if p.suffix.lower() not in _EX_OUT + tuple(EXPORT_FORMATS):
-        raise FacemorphError(f"{p}: unsupported output format {p.suffix or '(none)'!r}; use one of "
-                             f"{', '.join(_EX_OUT + tuple(EXPORT_FORMATS))}")
+        raise FacemorphError(f"{what} {p}: is a directory; give a file name for the output")
+    known = tuple(suffixes) if suffixes is not None else _EX_OUT + tuple(EXPORT_FORMATS)
+    if p.suffix.lower() not in known:
+        raise FacemorphError(f"{what} {p}: unsupported output format {p.suffix or '(none)'!r}; use one of "
+                             f"{', '.join(known)}")
+    _check_parents(p, f"{what} {p}")
+    check_writable(p)
+
+
+def _check_parents(p: Path, what: str) -> None:
+    """No file where a folder above ``p`` should be."""
     for parent in p.parents:
         if parent.exists():
             if not parent.is_dir():
-                raise FacemorphError(f"{p}: {parent} is a file, not a folder")
+                raise FacemorphError(f"{what}: {parent} is a file, not a folder")
             break
 
 
@@ -317,21 +335,58 @@ def _cmd_batch(args) -> int:
 
 def _cmd_embed(args) -> int:
     """``facemorph embed``: carry a host's deformation into slave meshes / point sets / triangle meshes."""
+    outdir = Path(args.output)
+    if outdir.exists() and not outdir.is_dir():
+        raise FacemorphError(f"-o {outdir}: is a file; embed writes into a folder")
+    _check_parents(outdir, f"-o {outdir}")
+    targets = {Path(sp): _embed_target(Path(sp), outdir) for sp in args.slaves}
+    by_target: dict[str, list[str]] = {}
+    for sp, t in targets.items():
+        by_target.setdefault(os.path.normcase(str(t)).casefold(), []).append(str(sp))
+    clash = [v for v in by_target.values() if len(v) > 1]
+    if clash:  # found before any work: one output would silently replace another
+        a = clash[0]
+        raise FacemorphError(f"slaves {', '.join(a)} would all be written to {targets[Path(a[0])]}: the outputs take the "
+                             "slaves' file names, so rename one (or embed them into separate -o folders)")
     ref = _read(args.host_ref, args.field)
     dfm = _read(args.host_deformed, args.field)
-    ref.check_same_topology(dfm, "reference and deformed hosts")
-    outdir = Path(args.output)
+    for mesh, path, what in ((ref, args.host_ref, "--host-ref"), (dfm, args.host_deformed, "--host-deformed")):
+        try:
+            mesh.check_inverted()
+        except InvertedElementError as exc:
+            raise InvertedElementError(f"{what} {path}: {exc} (an inverted host cannot carry slaves)",
+                                       exc.elements) from None
+    ref.check_same_topology(dfm, f"--host-ref {args.host_ref} and --host-deformed {args.host_deformed}")
     outdir.mkdir(parents=True, exist_ok=True)
     from .threads import limited, resolve
 
     with limited(resolve(args.threads, 3 * ref.n_params)):
-        for slave_path in args.slaves:
-            _embed_one(args, ref, dfm, Path(slave_path), outdir)
+        for slave_path, target in targets.items():
+            _embed_one(args, ref, dfm, slave_path, target)
     return 0
 
 
-def _embed_one(args, ref, dfm, sp: Path, outdir: Path) -> None:
-    """One slave of ``facemorph embed``: read, embed in ``ref``, carry to ``dfm``, write into ``outdir``."""
+_SLAVE_MESH = (".ply", ".obj", ".stl", ".off")
+_SLAVE_POINTS = (".csv", ".npy", ".xyz")
+
+
+def _embed_target(sp: Path, outdir: Path) -> Path:
+    """Where ``facemorph embed`` writes slave ``sp``: OUTDIR/<its name> (EX meshes as .exf, .xyz points as .csv)."""
+    from .io import EX_SUFFIXES
+
+    suffix = sp.suffix.lower()
+    target = outdir / sp.name
+    if suffix in EX_SUFFIXES or suffix in (".exnode", ".exelem"):
+        return target if suffix in _EX_OUT else target.with_suffix(".exf")
+    if suffix in _SLAVE_MESH:
+        return target
+    if suffix in _SLAVE_POINTS:
+        return target.with_suffix(".csv") if suffix == ".xyz" else target
+    raise FileFormatError(sp, None, "slaves must be EX meshes, .ply/.obj/.stl/.off surfaces or .csv/.npy/.xyz points")
+
+
+def _embed_one(args, ref, dfm, sp: Path, target: Path) -> None:
+    """One slave of ``facemorph embed``: read, embed in ``ref``, carry to ``dfm``, write to ``target``."""
     import numpy as np
     import torch
 
@@ -341,30 +396,31 @@ def _embed_one(args, ref, dfm, sp: Path, outdir: Path) -> None:
     from .io.points import read_points, write_points
 
     suffix = sp.suffix.lower()
-    target = outdir / sp.name
     if suffix in EX_SUFFIXES or suffix in (".exnode", ".exelem"):
         slave = _read(str(sp), args.field)
         moved = embed(ref, slave, outside=args.outside).transfer(dfm)
-        if target.suffix.lower() not in _EX_OUT:
-            target = target.with_suffix(".exf")
         _write(moved, str(target), args.field)
-    elif suffix in (".ply", ".obj", ".stl", ".off"):
+    elif suffix in _SLAVE_MESH:
         import trimesh
 
-        tm = trimesh.load(str(sp), force="mesh", process=False)
-        verts = torch.as_tensor(np.asarray(tm.vertices, dtype=np.float64))
-        faces = np.asarray(tm.faces, dtype=np.int64)
+        try:
+            tm = trimesh.load(str(sp), force="mesh", process=False)
+            verts = torch.as_tensor(np.asarray(tm.vertices, dtype=np.float64).reshape(-1, 3))
+            faces = np.asarray(tm.faces, dtype=np.int64).reshape(-1, 3)
+        except Exception as exc:  # noqa: BLE001 - trimesh raises anything on a malformed file
+            raise FileFormatError(sp, None, f"not a readable {suffix[1:].upper()} surface ({type(exc).__name__}: "
+                                            f"{exc})") from None
+        if len(verts) == 0 or len(faces) == 0:
+            raise FileFormatError(sp, None, "no triangles: a surface slave needs vertices and faces")
+        if not bool(torch.isfinite(verts).all()):
+            raise FileFormatError(sp, None, "vertices with NaN or infinite coordinates")
         moved = embed(ref, (verts, faces), outside=args.outside).transfer(dfm)
         out_tm = trimesh.Trimesh(moved.vertices.detach().numpy(), faces, process=False)
         atomic_write(target, lambda tmp: out_tm.export(tmp, file_type=suffix[1:]))
-    elif suffix in (".csv", ".npy", ".xyz"):
+    else:
         pts, _ = read_points(sp)
         moved = embed(ref, torch.as_tensor(pts), outside=args.outside).transfer(dfm)
-        if suffix == ".xyz":
-            target = target.with_suffix(".csv")
         write_points(moved.detach().numpy(), target)
-    else:
-        raise FileFormatError(sp, None, "slaves must be EX meshes, .ply/.obj/.stl/.off surfaces or .csv/.npy points")
     print(f"wrote {target}")
 
 
@@ -373,6 +429,7 @@ def _cmd_synthetic(args) -> int:
     from .io.points import write_points
     from .synthetic import make_case
 
+    _check_output(args.output, (".npy", ".csv"))
     mesh = _read(args.mesh, args.field)
     case = make_case(args.case, mesh=mesh, n_points=args.points, noise=args.noise, seed=args.seed, skin=args.group)
     out = write_points(case.points.numpy(), args.output)
@@ -400,13 +457,45 @@ def _cmd_population(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors in one line (the error, then the command's usage)."""
+
+    def error(self, message: str):  # noqa: D401 - argparse's hook
+        usage = " ".join(self.format_usage().split())
+        self.exit(2, f"{self.prog}: error: {message} ({usage})\n")
+
+
+def _number(kind: type, low: float | None = None, strict: bool = False, high: float | None = None):
+    """An argparse type: an int or a finite float, at least ``low`` (above it when ``strict``), at most ``high``."""
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, got {text!r}")
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        if low is not None and (v < low or (strict and v == low)):
+            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {low:g}, got {text}")
+        if high is not None and v > high:
+            raise argparse.ArgumentTypeError(f"must be <= {high:g}, got {text}")
+        return v
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+_COUNT = _number(int, 1)
+_LENGTH = _number(float, 0.0, strict=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for documentation and tests)."""
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument(
         "-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="log progress; show tracebacks"
     )
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="facemorph",
         description="Volume-preserving customization of cubic Hermite face models to skin scans.",
         parents=[common],
@@ -429,7 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("output", help="output file; the format follows the suffix")
     q.add_argument("--field", default="coordinates", help="coordinate field (default: coordinates)")
     q.add_argument("--group", default=None, help="face group for surfaces, element group for .vtu")
-    q.add_argument("--resolution", type=int, default=None,
+    q.add_argument("--resolution", type=_COUNT, default=None,
                    help="subdivisions per element side (default: 2 for .vtu, 4 for surfaces)")
     q.set_defaults(func=_cmd_convert)
 
@@ -437,8 +526,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write an example tricubic Hermite mesh built in code.")
     q.add_argument("kind", choices=["shell", "box"], help="shell: a face-like thick spherical patch; box: a box")
     q.add_argument("-o", "--output", required=True, help="output file (.exf, or any convert output format)")
-    q.add_argument("--shape", type=int, nargs=3, metavar="N", help="elements per direction")
-    q.add_argument("--size", type=float, nargs=3, metavar="MM", default=(1.0, 1.0, 1.0), help="box size in mm")
+    q.add_argument("--shape", type=_COUNT, nargs=3, metavar="N", help="elements per direction")
+    q.add_argument("--size", type=_LENGTH, nargs=3, metavar="MM", default=(1.0, 1.0, 1.0), help="box size in mm")
     q.add_argument("--field", default="coordinates", help="coordinate field name (default: coordinates)")
     q.set_defaults(func=_cmd_example)
 
@@ -457,15 +546,15 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--icp", action=argparse.BooleanOptionalAction, default=True, help="refine by ICP (default: on)")
     q.add_argument("--robust", action=argparse.BooleanOptionalAction, default=True,
                    help="reject wrong landmarks (least median of squares; default: on)")
-    q.add_argument("--threshold", type=float, default=None, help="landmark rejection threshold in mm (default: 2.5 sigma)")
+    q.add_argument("--threshold", type=_LENGTH, default=None, help="landmark rejection threshold in mm (default: 2.5 sigma)")
     q.add_argument("--map", default=None, help="CSV of scan_name,model_name pairs")
     q.add_argument("--units", default="auto", choices=["auto", "mm", "m", "cm", "um"], help="scan units (default: auto)")
     q.add_argument("--model-units", default="auto", choices=["auto", "mm", "m", "cm", "um"], help="surface model units")
-    q.add_argument("--icp-distance", type=float, default=5.0, help="ICP correspondence cut-off in mm (default 5)")
+    q.add_argument("--icp-distance", type=_LENGTH, default=5.0, help="ICP correspondence cut-off in mm (default 5)")
     q.add_argument("--icp-kernel", default="tukey", choices=["tukey", "huber", "none"], help="ICP robust kernel")
     q.add_argument("--icp-region", nargs="+", metavar="NAME", default=None,
                    help="model landmarks whose neighbourhoods are the rigid region ICP uses")
-    q.add_argument("--icp-radius", type=float, default=30.0, help="radius of the ICP region in mm (default 30)")
+    q.add_argument("--icp-radius", type=_LENGTH, default=30.0, help="radius of the ICP region in mm (default 30)")
     q.add_argument("--group", default=None, help="face group of a Hermite model for ICP (default: skin, if any)")
     q.set_defaults(func=_cmd_register)
     q = sub.add_parser("fit-surface", parents=[common], help="fit a mesh's face group to points",
@@ -530,7 +619,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--dry-run", action="store_true",
                    help="check everything and list which subjects would run, resume or be skipped, and why")
     q.add_argument("-q", "--quiet", action="store_true", help="no progress bar or report: print the batch directory only")
-    q.add_argument("--threads", default=None, metavar="N", type=int, help="torch and BLAS threads per worker (the "
+    q.add_argument("--threads", default=None, metavar="N", type=_COUNT, help="torch and BLAS threads per worker (the "
                    "batch config's threads, default 1)")
     q.set_defaults(func=_cmd_batch)
 
@@ -554,8 +643,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("mesh", help="reference mesh (.exf) with the face group and a 'deep' group")
     q.add_argument("-o", "--output", required=True, help="points (.npy or .csv)")
     q.add_argument("--group", default="skin", help="face group to sample (default: skin)")
-    q.add_argument("--points", type=int, default=5000, help="number of points (default 5000)")
-    q.add_argument("--noise", type=float, default=0.2, help="Gaussian noise in mm (default 0.2)")
+    q.add_argument("--points", type=_COUNT, default=5000, help="number of points (default 5000)")
+    q.add_argument("--noise", type=_number(float, 0.0), default=0.2, help="Gaussian noise in mm (default 0.2)")
     q.add_argument("--seed", type=int, default=0, help="random seed")
     q.add_argument("--field", default="coordinates", help="coordinate field (default: coordinates)")
     q.set_defaults(func=_cmd_synthetic)
@@ -570,9 +659,9 @@ def build_parser() -> argparse.ArgumentParser:
     pop.required = True
     r = pop.add_parser("make", parents=[common], help="write a population of subject scans and its manifest")
     r.add_argument("output", metavar="OUT", help="output folder (sNN.ply, sNN.csv, subjects.json, subjects.csv)")
-    r.add_argument("--subjects", type=int, default=6, metavar="N", help="number of subjects (default 6)")
+    r.add_argument("--subjects", type=_COUNT, default=6, metavar="N", help="number of subjects (default 6)")
     r.add_argument("--seed", type=int, default=0, help="random seed of the deformation parameters (default 0)")
-    r.add_argument("--max-points", type=int, default=20000, metavar="M",
+    r.add_argument("--max-points", type=_number(int, 0), default=20000, metavar="M",
                    help="scans with more vertices become point clouds of M vertices (default 20000; 0: keep all)")
     r.add_argument("--corrupt", nargs="+", metavar="ID", default=None,
                    help="write these subjects' scans damaged (truncated PLY), for fault-tolerance tests")
@@ -581,7 +670,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("batch_dir", metavar="BATCH_OUTPUT_DIR", help="a facemorph batch output folder (with subjects/)")
     r.add_argument("-o", "--output", default=None, metavar="DIR",
                    help="where to write (default: BATCH_OUTPUT_DIR/population)")
-    r.add_argument("--modes", type=int, default=3, help="modes written as meshes at mean +- 2 sigma (default 3)")
+    r.add_argument("--modes", type=_number(int, 0), default=3, help="modes written as meshes at mean +- 2 sigma (default 3)")
     r.add_argument("--space", default="nodes", choices=["parameters", "nodes"],
                    help="PCA of the node positions (default) or of every nodal parameter")
     r.add_argument("--no-figure", action="store_true", help="skip overview.png")
@@ -589,12 +678,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _one_line(exc: BaseException) -> str:
+#: The longest error line the CLI prints (the rest with --verbose).
+MAX_ERROR_LINE = 500
+
+
+def _one_line(exc: BaseException, full: bool = False) -> str:
+    """The error as one line, at most :data:`MAX_ERROR_LINE` characters unless ``full``."""
     if isinstance(exc, OSError) and exc.filename is not None:
         msg = f"{exc.strerror or type(exc).__name__}: {exc.filename}"
     else:
         msg = str(exc) or type(exc).__name__
-    return " ".join(msg.splitlines())
+    msg = " ".join(msg.split())
+    if not full and len(msg) > MAX_ERROR_LINE:
+        msg = f"{msg[:MAX_ERROR_LINE]}... ({len(msg) - MAX_ERROR_LINE} more characters with --verbose)"
+    return msg
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -623,23 +720,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FitError as exc:
         if verbose:
             traceback.print_exc()
-        print(f"facemorph: fit failed: {_one_line(exc)}", file=sys.stderr)
+        print(f"facemorph: fit failed: {_one_line(exc, verbose)}", file=sys.stderr)
         return 3
+    except BrokenPipeError:  # e.g. `facemorph info x | head`
+        return 0
     except _USER_ERRORS as exc:
         if verbose:
             traceback.print_exc()
-        print(f"facemorph: error: {_one_line(exc)}", file=sys.stderr)
+        print(f"facemorph: error: {_one_line(exc, verbose)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("facemorph: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # e.g. `facemorph info x | head`
-        return 0
     except Exception as exc:  # noqa: BLE001 - the CLI's last line of defence
         if verbose:
             traceback.print_exc()
         print(
-            f"facemorph: internal error: {type(exc).__name__}: {_one_line(exc)} (run with --verbose for the traceback)",
+            f"facemorph: internal error: {type(exc).__name__}: {_one_line(exc, verbose)} (run with --verbose for the "
+            "traceback)",
             file=sys.stderr,
         )
         return 1

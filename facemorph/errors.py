@@ -9,6 +9,7 @@ __all__ = [
     "FileFormatError",
     "MissingDependencyError",
     "OutsideHostError",
+    "WriteError",
 ]
 
 
@@ -48,6 +49,19 @@ class FileFormatError(FacemorphError, ValueError):
         self.reason = reason
         where = f"{self.path}:{line}" if line is not None else self.path
         super().__init__(f"{where}: {reason}")
+
+
+class WriteError(FacemorphError, OSError):
+    """A file could not be written (disk full, a file size limit, a folder that is a file, no permission): the
+    message names the file that was to be written, never a temporary one; nothing partial is left there."""
+
+    def __init__(self, path, reason: str):
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"cannot write {self.path}: {reason}")
+
+    def __str__(self) -> str:  # OSError's own __str__ would show the errno form
+        return f"cannot write {self.path}: {self.reason}"
 
 
 class MissingDependencyError(FacemorphError, ImportError):

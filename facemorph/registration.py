@@ -700,6 +700,28 @@ class RegistrationOptions:
     surface_group: str | None = None
     surface_resolution: int = 6
 
+    def __post_init__(self) -> None:
+        def finite(name: str, v, strict: bool, optional: bool = False) -> None:
+            if v is None and optional:
+                return
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (strict and v == 0):
+                raise ValueError(f"{name} must be a finite number {'> 0' if strict else '>= 0'}"
+                                 f"{' (or null)' if optional else ''}, got {v!r}")
+
+        finite("threshold", self.threshold, True, optional=True)
+        finite("icp_kernel_k", self.icp_kernel_k, True, optional=True)
+        for name in ("min_threshold", "collinear_tol"):
+            finite(name, getattr(self, name), False)
+        for name in ("icp_max_distance", "icp_region_radius"):
+            finite(name, getattr(self, name), True)
+        if not 0.0 <= self.spread_tol <= 1.0:
+            raise ValueError(f"spread_tol must be in [0, 1], got {self.spread_tol!r}")
+        for name in ("max_hypotheses", "icp_max_iterations", "surface_resolution"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.icp_kernel not in ("tukey", "huber", "none"):
+            raise ValueError(f"icp_kernel must be tukey, huber or none, got {self.icp_kernel!r}")
+
 
 def _points_of(scan) -> np.ndarray:
     from .io.scans import Scan

@@ -55,7 +55,6 @@ import logging.handlers
 import math
 import os
 import platform
-import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -555,11 +554,11 @@ def _latest_run(name: str) -> Path | None:
     return max(cands, key=lambda p: (p.stat().st_mtime, p.name)) if cands else None
 
 
-def _is_run_dir(p: Path) -> bool:
-    return (p / "config.resolved.yaml").exists() or (p / "checkpoint.pt").exists()
-
-
 def _choose_run_dir(cfg: RunConfig, run_dir, resume: bool) -> Path:
+    """The run directory, checked (nothing is written): one to resume must hold a run; a fresh run's must be
+    missing, empty, or (``output.overwrite``) facemorph's own (:mod:`facemorph.rundir`)."""
+    from .rundir import check_dir, check_resumable
+
     if run_dir is not None:
         d = Path(run_dir)
     elif cfg.output.dir:
@@ -571,15 +570,9 @@ def _choose_run_dir(cfg: RunConfig, run_dir, resume: bool) -> Path:
     else:
         return _timestamped(cfg.name)
     if resume:
-        if not d.is_dir() or not _is_run_dir(d):
-            raise ConfigError(f"--resume: {d} is not a facemorph run directory (no config.resolved.yaml)")
-        return d
-    if d.exists() and (not d.is_dir() or any(d.iterdir())):
-        if not cfg.output.overwrite:
-            raise ConfigError(f"run directory {d} exists: continue it with --resume, replace it with "
-                              "output.overwrite=true, or choose another --run-dir")
-        if not d.is_dir() or not _is_run_dir(d):
-            raise ConfigError(f"output.overwrite: {d} is not a facemorph run directory; refusing to replace it")
+        check_resumable(d)
+    else:
+        check_dir(d, replace=cfg.output.overwrite, what="run directory")
     return d
 
 
@@ -661,10 +654,9 @@ def _load_checkpoint(path: Path) -> dict:
 
 
 def _append_jsonl(path: Path, rec: dict) -> None:
-    with open(path, "a", encoding="utf-8") as fh:
-        fh.write(json.dumps(json_safe(rec), allow_nan=False) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
+    from .io.atomic import append_line
+
+    append_line(path, json.dumps(json_safe(rec), allow_nan=False), sync=True)
 
 
 @dataclass
@@ -680,6 +672,7 @@ class _Run:
     converged: bool
     resumed_from: int | None
     t0: float
+    lock: Any = None  # the run directory's facemorph.rundir.DirLock, held until the run ends
 
     @property
     def pending(self) -> bool:
@@ -766,8 +759,9 @@ def _rounds(runs: Sequence[_Run], callback: Callable[[int, dict], None] | None) 
 
 
 def _log_line(d: Path, msg: str, level: str = "INFO") -> None:
-    with open(d / "run.log", "a", encoding="utf-8") as fh:
-        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {level} facemorph.run: {msg}\n")
+    from .io.atomic import append_line
+
+    append_line(d / "run.log", f"{time.strftime('%Y-%m-%d %H:%M:%S')} {level} facemorph.run: {msg}")
 
 
 def _muscle_rows(cfg: RunConfig, inp: Inputs, moved: dict[str, HermiteMesh]) -> dict[str, dict]:
@@ -1021,12 +1015,28 @@ def run(
         raise
     finally:
         runlog.close()
+        if r is not None:
+            r.lock.release()
 
 
 def _begin(cfg: RunConfig, run_dir, resume: bool, runlog: "_RunLog", t0: float) -> _Run:
     """Everything before the rounds: inputs checked, the run directory chosen and started (or resumed)."""
+    from .rundir import RUN_LOCK, DirLock
+
     inp = prepare(cfg)
     d = _choose_run_dir(cfg, run_dir, resume)
+    d.mkdir(parents=True, exist_ok=True)
+    lock = DirLock(d / RUN_LOCK, "run")  # a second run of this directory stops here (exit code 2)
+    try:
+        return _start(cfg, inp, d, lock, resume, runlog, t0)
+    except BaseException:
+        lock.release()
+        raise
+
+
+def _start(cfg: RunConfig, inp: Inputs, d: Path, lock, resume: bool, runlog: "_RunLog", t0: float) -> _Run:
+    from .rundir import mark, prepare_dir
+
     fingerprint = json.dumps(json_safe(_fingerprint(cfg)), sort_keys=True)
     params, history, converged, resumed_from = inp.host.params.detach().to("cpu", torch.float64).clone(), [], False, None
     if resume and (d / "checkpoint.pt").exists():
@@ -1047,27 +1057,33 @@ def _begin(cfg: RunConfig, run_dir, resume: bool, runlog: "_RunLog", t0: float) 
             raise ConfigError(f"--resume {d}: checkpoint parameters {tuple(params.shape)} do not fit the host "
                               f"{tuple(inp.host.params.shape)}")
         history, converged, resumed_from = list(ck["history"]), bool(ck["converged"]), int(ck["round"])
-    if not resume and d.exists():
-        shutil.rmtree(d)  # only a facemorph run dir with output.overwrite gets here (see _choose_run_dir)
-    d.mkdir(parents=True, exist_ok=True)
+    if resume:
+        mark(d)  # a run from before markers becomes marked
+        kept = []
+    else:  # only facemorph's outputs of an earlier run go (output.overwrite); anything else stays
+        kept = prepare_dir(d, replace=cfg.output.overwrite, what="run directory")
     for stale in ("DONE", "FAILED", "metrics.json", "metrics.md"):
         (d / stale).unlink(missing_ok=True)
     runlog.open(d / "run.log")
     from .io.atomic import atomic_write_text
 
     log.info("%s run %s in %s (config %s)", "resuming" if resume else "starting", cfg.name, d, cfg.source)
+    if kept:
+        log.info("kept %d file(s) facemorph did not write: %s", len(kept), ", ".join(kept[:10]))
     if resumed_from is not None:
         log.info("resuming after round %d%s", resumed_from, " (converged)" if converged else "")
     atomic_write_text(d / "config.resolved.yaml", dump_config(cfg))
     atomic_write_text(d / "versions.json", _json(package_versions()))
     atomic_write_text(d / "metrics.jsonl", "".join(json.dumps(json_safe(h), allow_nan=False) + "\n" for h in history))
-    np.save(d / "scan_points.npy", inp.points.numpy())
+    from .io.points import write_points
+
+    write_points(inp.points.numpy(), d / "scan_points.npy")  # atomic: a full disk leaves no partial file
     _write_registered_scan(cfg, inp, d)
     if inp.transform is not None:
         inp.transform.to_json(d / "transform.json")
     log.info("model %s: %r; %d muscles %s", inp.model_source, inp.host, len(inp.muscles), list(inp.muscles))
     log.info("data: %s, %d points", inp.scan_source, len(inp.points))
-    return _Run(cfg, inp, d, fingerprint, params, history, converged, resumed_from, t0)
+    return _Run(cfg, inp, d, fingerprint, params, history, converged, resumed_from, t0, lock)
 
 
 def _write_registered_scan(cfg: RunConfig, inp: Inputs, d: Path) -> None:
@@ -1190,42 +1206,46 @@ def run_many(
     flags = [resume] * n if isinstance(resume, bool) else list(resume)
     results: list[RunResult | BaseException | None] = [None] * n
     runs: dict[int, _Run] = {}
-    for i, (c, d) in enumerate(zip(configs, run_dirs)):
-        t0 = time.perf_counter()
-        runlog = _RunLog()
-        try:
-            cfg = c if isinstance(c, RunConfig) else load_config(c)
-            runs[i] = _begin(cfg, d, flags[i], runlog, t0)
-        except Exception as exc:  # noqa: BLE001 - one subject's failure is its result, not the batch's
-            results[i] = exc
-        finally:
-            runlog.close()
-    groups: dict[tuple, list[int]] = {}
-    for i, r in runs.items():
-        groups.setdefault(_batch_key(r), []).append(i)
-    for members in groups.values():
-        cb = None if callback is None else (lambda j, rec, members=members: callback(members[j], rec))
-        errors = _rounds([runs[i] for i in members], cb)
-        for j, exc in errors.items():
-            i = members[j]
+    try:
+        for i, (c, d) in enumerate(zip(configs, run_dirs)):
+            t0 = time.perf_counter()
             runlog = _RunLog()
             try:
-                runlog.open(runs[i].d / "run.log")
-                _failed(runs[i], exc)
+                cfg = c if isinstance(c, RunConfig) else load_config(c)
+                runs[i] = _begin(cfg, d, flags[i], runlog, t0)
+            except Exception as exc:  # noqa: BLE001 - one subject's failure is its result, not the batch's
+                results[i] = exc
             finally:
                 runlog.close()
-            results[i] = exc
-    for i, r in runs.items():
-        if results[i] is not None:
-            continue
-        runlog = _RunLog()
-        try:
-            runlog.open(r.d / "run.log")
-            results[i] = _finish(r)
-        except Exception as exc:  # noqa: BLE001 - as above
-            results[i] = exc
-        finally:
-            runlog.close()
+        groups: dict[tuple, list[int]] = {}
+        for i, r in runs.items():
+            groups.setdefault(_batch_key(r), []).append(i)
+        for members in groups.values():
+            cb = None if callback is None else (lambda j, rec, members=members: callback(members[j], rec))
+            errors = _rounds([runs[i] for i in members], cb)
+            for j, exc in errors.items():
+                i = members[j]
+                runlog = _RunLog()
+                try:
+                    runlog.open(runs[i].d / "run.log")
+                    _failed(runs[i], exc)
+                finally:
+                    runlog.close()
+                results[i] = exc
+        for i, r in runs.items():
+            if results[i] is not None:
+                continue
+            runlog = _RunLog()
+            try:
+                runlog.open(r.d / "run.log")
+                results[i] = _finish(r)
+            except Exception as exc:  # noqa: BLE001 - as above
+                results[i] = exc
+            finally:
+                runlog.close()
+    finally:
+        for r in runs.values():
+            r.lock.release()
     return results  # type: ignore[return-value]
 
 

@@ -77,7 +77,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .config import ConfigError, _check, parse_overrides
+from .config import ConfigError, _check, construct, load_yaml, parse_overrides
 from .errors import FacemorphError, FileFormatError
 from .fit import FitOptions
 from .registration import RegistrationOptions
@@ -408,12 +408,14 @@ def _build(cls: type, data: Any, prefix: str, sources: Mapping[str, str]):
             raise ConfigError(f"{kw}: {exc}") from None
         _choice(dotted, checked, kw)
         target[key] = checked
-    try:
-        if flat_cls is not None:
-            kwargs[flat_attr] = flat_cls(**flat_kwargs)
-        return cls(**kwargs)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: {prefix or 'config'}: {exc}") from None
+    def at(key: str | None) -> str:  # the message prefix of a key's value (its file and line) or the section's
+        if key is None:
+            return f"{where}: {prefix or 'config'}: "
+        return f"{_where(sources, f'{prefix}.{key}' if prefix else key)}: " + (f"{prefix}." if prefix else "")
+
+    if flat_cls is not None:
+        kwargs[flat_attr] = construct(flat_cls, flat_kwargs, at)
+    return construct(cls, kwargs, at)
 
 
 def _validate(cfg: RunConfig) -> None:
@@ -464,13 +466,29 @@ def _flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _record(sources: dict[str, str], layer: Mapping, where: str) -> None:
-    """Note where each key of ``layer`` came from: leaves always, sections only where not yet known."""
-    for k, v in _flatten(layer).items():
+def _key_lines(d: Mapping, prefix: str = "") -> dict[str, int]:
+    """Dotted key → line of a layer read by :func:`facemorph.config.load_yaml` (mappings that know their lines)."""
+    out = {}
+    lines = getattr(d, "lines", None) or {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if k in lines:
+            out[key] = lines[k]
         if isinstance(v, Mapping):
-            sources.setdefault(k, where)
+            out.update(_key_lines(v, key + "."))
+    return out
+
+
+def _record(sources: dict[str, str], layer: Mapping, where: str) -> None:
+    """Note where each key of ``layer`` came from (``file:line`` where the layer knows its lines): leaves
+    always, sections only where not yet known."""
+    lines = _key_lines(layer)
+    for k, v in _flatten(layer).items():
+        w = f"{where}:{lines[k]}" if k in lines else where
+        if isinstance(v, Mapping):
+            sources.setdefault(k, w)
         else:
-            sources[k] = where
+            sources[k] = w
 
 
 def _merge(base: dict, top: Mapping) -> dict:
@@ -531,23 +549,12 @@ def _resolve_paths(d: dict, base: Path | None) -> dict:
 
 
 def _read_yaml(path: Path) -> dict:
-    import yaml
-
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileNotFoundError(2, "no such config file", str(path)) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        line = mark.line + 1 if mark is not None else None
-        raise FileFormatError(path, line, f"not valid YAML: {getattr(exc, 'problem', None) or exc}") from None
+    data = load_yaml(path, "config")
     if data is None:
         return {}
     if not isinstance(data, Mapping):
         raise FileFormatError(path, None, f"a config must be a mapping of keys at the top level, got {type(data).__name__}")
-    return dict(data)
+    return data
 
 
 def _load_layers(path: Path, stack: tuple[Path, ...], sources: dict[str, str]) -> dict:
