@@ -603,6 +603,11 @@ def _prepare(mesh, points, opts, weights, normals, attachments, initial, device,
         pts_l.append(pb)
     n_pts = [len(pb) for pb in pts_l]
     N = max(n_pts)
+    from .resources import check_memory, fit_memory
+
+    check_memory(fit_memory(B * N, torch.finfo(dtype).bits // 8) if dev.type == "cpu" else 0.0,
+                 f"a fit of {B} x {N} data points",
+                 "keep fewer points (a run config's scan.max_points or scan.voxel_size, fit-surface --max-points)")
     # Padding rows repeat the subject's first point with weight 0: they project like real points and
     # contribute nothing.
     pts = torch.stack([torch.cat([pb, pb[:1].expand(N - len(pb), 3)]) for pb in pts_l])
