@@ -893,12 +893,48 @@ def format_plan(plan: Plan) -> str:
 
 
 # ------------------------------------------------------------------------------------------------ workers
-def _init_worker(threads: int) -> None:
-    """Process-pool initializer: torch threads, and Ctrl-C left to the batch (it terminates the workers)."""
+#: How often a pool worker checks that its batch process is alive (seconds).
+WATCHDOG_PERIOD = 0.5
+
+
+def _init_worker(threads: int, parent: int | None = None) -> None:
+    """Process-pool initializer: torch threads, Ctrl-C left to the batch (it terminates the workers), and a
+    watchdog that ends the worker when the batch process dies (``kill -9`` of the batch leaves no worker)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent is not None:
+        _watch_parent(parent)
     import torch
 
     torch.set_num_threads(threads)
+
+
+def _watch_parent(parent: int) -> None:
+    """End this process once ``parent`` is no longer its parent (it died and this one was re-parented).
+
+    Linux's ``PR_SET_PDEATHSIG`` asks the kernel to send SIGKILL at once; a daemon thread polling
+    ``os.getppid()`` every :data:`WATCHDOG_PERIOD` s covers other systems and the case where the pool's
+    spawning thread, not the process, is what PDEATHSIG follows. Every output is written atomically, so a
+    worker ended mid-round loses only that round (its subject resumes from its checkpoint)."""
+    import threading
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # the batch died before the prctl
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(WATCHDOG_PERIOD)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="facemorph-batch-watchdog", daemon=True).start()
 
 
 def _now() -> str:
@@ -1055,7 +1091,7 @@ class _LocalExecutor(_Executor):
 
         self.workers, self.threads = workers, threads
         self._make = lambda: ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                                 initializer=_init_worker, initargs=(threads,))
+                                                 initializer=_init_worker, initargs=(threads, os.getpid()))
         self.pool = self._make()
         self.slots = workers
         self.describe = f"local process pool ({workers} x {threads} threads)"

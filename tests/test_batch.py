@@ -23,6 +23,7 @@ import torch
 import yaml
 
 from facemorph.cli import main
+from facemorph.io.exformat import read_ex
 from facemorph.io.scans import Scan, write_scan
 from facemorph.run import shell_face_model
 from facemorph.synthetic import make_case
@@ -392,6 +393,70 @@ def test_sigterm_mid_batch_marks_it_interrupted_and_a_rerun_resumes_it(tmp_path)
     m2 = json.loads((out / "subjects" / "s02" / "metrics.json").read_text())
     assert m2["resumed_from_round"] >= 1 and m2["fit"]["rounds"] == 8
     assert st["subjects"]["s02"]["resumed_from_round"] == m2["resumed_from_round"]
+    # the interrupted-and-resumed batch fits what an uninterrupted one fits (to the inner tolerance)
+    ref = tmp_path / "ws" / "uninterrupted"
+    assert batch(cfg, f"output={ref}", "-q") == 0
+    for sid in ("s01", "s02", "s03"):
+        a = read_ex(out / "subjects" / sid / "host.exf").params
+        b = read_ex(ref / "subjects" / sid / "host.exf").params
+        assert float((a - b).abs().max()) <= 1e-3, sid
+
+
+def _descendants(pid: int) -> set[int]:
+    """Every live process below ``pid`` (Linux /proc)."""
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if fields[0] != "Z":
+                children.setdefault(int(fields[1]), []).append(int(d.name))
+    out, todo = set(), [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.add(c)
+            todo.append(c)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_kill_9_of_a_batch_leaves_no_live_worker_within_5_s(tmp_path):
+    cfg = make_workspace(tmp_path / "ws", n=2, bad=(), columns={"fit.max_outer": {"s01": "30", "s02": "30"},
+                                                                "fit.tol": {"s01": "0", "s02": "0"},
+                                                                "fit.decrease_tol": {"s01": "0", "s02": "0"}},
+                         batch={"workers": 2})
+    out = tmp_path / "ws" / "out"
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([sys.executable, "-m", "facemorph", "batch", str(cfg), f"output={out}", "-q"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        cks = [out / "subjects" / s / "checkpoint.pt" for s in ("s01", "s02")]
+        while not any(c.exists() for c in cks) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert any(c.exists() for c in cks) and proc.poll() is None
+        workers = _descendants(proc.pid)
+        assert len(workers) >= 2, workers  # the pool's workers (and multiprocessing's resource tracker)
+        proc.kill()
+        proc.wait(timeout=10)
+        t0 = time.monotonic()
+        while any(_alive(w) for w in workers) and time.monotonic() - t0 < 5.0:
+            time.sleep(0.05)
+        assert not [w for w in workers if _alive(w)], "workers outlived their batch by 5 s"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for w in _descendants(proc.pid):
+            os.kill(w, signal.SIGKILL)
 
 
 def test_population_config_loads_as_a_batch_config(tmp_path):
