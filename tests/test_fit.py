@@ -50,8 +50,10 @@ def test_sag_case_meets_paper_targets(sag, sag_fit):
     print("sag", {k: round(v, 5) if isinstance(v, float) else v for k, v in m.items()})
     assert m["rms_initial"] > 5 * sag.noise
     assert abs(m["rms_final"] - sag.noise) <= 0.1 * sag.noise
-    assert m["abs_volume_change_percent"] <= 0.05
-    assert m["material_rms_final"] <= 0.5 * m["material_rms_initial"]
+    # Bounds a few times what the fit achieves (0.0016 %, 0.29 mm), so that a regression fails them: a volume
+    # term 100x weaker gives 0.042 %.
+    assert m["abs_volume_change_percent"] <= 0.01
+    assert m["material_rms_final"] <= 0.45  # mm, from 2.16
     assert m["min_jacobian"] > 0
 
 
@@ -60,8 +62,9 @@ def test_cheek_case_meets_paper_targets(cheek, cheek_fit):
     print("cheek", {k: round(v, 5) if isinstance(v, float) else v for k, v in m.items()})
     assert m["rms_initial"] > 10 * cheek.noise
     assert abs(m["rms_final"] - cheek.noise) <= 0.1 * cheek.noise
-    assert m["abs_volume_change_percent"] <= 0.05
-    assert m["material_rms_final"] < m["material_rms_initial"]
+    # achieved: 0.0038 %, 0.83 mm (from 3.01); a volume term 100x weaker gives 0.149 %
+    assert m["abs_volume_change_percent"] <= 0.02
+    assert m["material_rms_final"] <= 1.1  # mm
 
 
 def test_volume_term_matters():
