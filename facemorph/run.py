@@ -151,10 +151,17 @@ def _template(what: str):
 _BUILTIN_CACHE: dict[tuple, _Model] = {}
 
 
+def _digest_or_none(path: str | None) -> str | None:
+    """The sha256 of a file (a builtin model built from it is rebuilt when it changes), or None."""
+    if not path:
+        return None
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def _load_model(cfg: RunConfig) -> _Model:
     m = cfg.model
     if m.builtin:
-        key = (m.builtin, tuple(m.shape))
+        key = (m.builtin, tuple(m.shape), _digest_or_none(m.landmarks))
         if key not in _BUILTIN_CACHE:
             _BUILTIN_CACHE[key] = _build_model(cfg)
         c = _BUILTIN_CACHE[key]
@@ -173,7 +180,13 @@ def _build_model(cfg: RunConfig) -> _Model:
     if m.builtin == "fsaverage" or m.folder:
         what = "model.builtin: fsaverage" if m.builtin else "model.folder"
         tpl = _template(what)
-        fm = tpl.fsaverage_face_model() if m.builtin else tpl.FaceModel.read(m.folder)
+        if m.builtin:
+            from .io.landmarks import read_landmarks
+
+            given = read_landmarks(m.landmarks) if m.landmarks else None
+            fm = tpl.fsaverage_face_model(landmarks=given)
+        else:
+            fm = tpl.FaceModel.read(m.folder)
         return _Model(fm.host, dict(fm.muscles), _face_model_landmarks(fm), m.builtin or m.folder,
                       getattr(tpl, "canonical_landmarks", None))
     host = read_mesh(m.host, field=m.field)

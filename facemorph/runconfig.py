@@ -10,6 +10,8 @@ A run config has these sections (every key optional; defaults below)::
       host: host.exf              # the host (superficial fascia) mesh
       muscles: [zyg.exf, oo.exf]  # embedded muscle meshes: files, or a folder of .exf files
       folder: model/              # a FaceModel folder written by facemorph.template.FaceModel.write
+      landmarks: null             # fsaverage only: a landmark file of positions on the head (mm), projected onto
+                                  # its skin, that place the muscles and are the model's landmarks (else estimated)
       field: coordinates
     scan:                         # the skin data: exactly one of path, dataset, synthetic
       path: scan.ply              # .ply .obj .stl .off .xyz .pcd .pts
@@ -138,6 +140,7 @@ class ModelConfig:
     host: str | None = None
     muscles: tuple[str, ...] = ()
     folder: str | None = None
+    landmarks: str | None = None
     field: str = "coordinates"
 
     def __post_init__(self) -> None:
@@ -249,6 +252,7 @@ PATH_KEYS = (
     "model.host",
     "model.muscles",
     "model.folder",
+    "model.landmarks",
     "scan.path",
     "scan.landmarks",
     "scan.muscle_data.*",
@@ -437,6 +441,9 @@ def _validate(cfg: RunConfig) -> None:
     if cfg.model.muscles and not cfg.model.host:
         raise ConfigError(f"{cfg.where('model.muscles')}: model.muscles go with model.host (a builtin or folder model "
                           "brings its own muscles)")
+    if cfg.model.landmarks and cfg.model.builtin != "fsaverage":
+        raise ConfigError(f"{cfg.where('model.landmarks')}: model.landmarks places the landmarks of the builtin fsaverage "
+                          "model; a host or folder model brings its own (or give registration.model_landmarks)")
     one_of("scan", ("path", "dataset", "synthetic"), cfg.scan)
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", cfg.name or "") or cfg.name in (".", ".."):
         raise ConfigError(f"{cfg.where('name')}: name must be letters, digits, '_', '.' or '-' (it names the run "
@@ -726,7 +733,8 @@ def input_paths(cfg: RunConfig) -> list[tuple[str, str]]:
     """``[(dotted key, path)]`` of every input file the config names."""
     out = []
     m, s, r = cfg.model, cfg.scan, cfg.registration
-    for key, v in (("model.host", m.host), ("model.folder", m.folder), ("scan.path", s.path), ("scan.landmarks", s.landmarks),
+    for key, v in (("model.host", m.host), ("model.folder", m.folder), ("model.landmarks", m.landmarks),
+                   ("scan.path", s.path), ("scan.landmarks", s.landmarks),
                    ("registration.transform", r.transform), ("registration.map", r.map)):
         if v:
             out.append((key, v))

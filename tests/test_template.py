@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 import pytest
+
+from facemorph.config import ConfigError
 import torch
 import trimesh
 
@@ -205,9 +207,10 @@ def test_fsaverage_write_read_round_trip(fsaverage, tmp_path):
         fm = region.getFieldmodule()
         integral = fm.createFieldMeshIntegral(fm.createFieldConstant(1.0), fm.findFieldByName("coordinates"),
                                               fm.findMeshByDimension(3))
-        integral.setNumbersOfPoints(5)
+        integral.setNumbersOfPoints(4)  # Zinc's Gauss rules stop at 4 points a direction (5 gives 4's result)
         ok, vol = integral.evaluateReal(fm.createFieldcache(), 1)
-        assert ok == 1 and math.isclose(vol, float(mesh.volume()), rel_tol=1e-8), path.name
+        assert ok == 1 and math.isclose(vol, float(mesh.volume(order=4)), rel_tol=1e-12), path.name
+        assert math.isclose(vol, float(mesh.volume()), rel_tol=1e-7), path.name  # 4-point rule vs the exact 5
 
 
 @pytest.mark.network
@@ -218,6 +221,40 @@ def test_main_writes_fsaverage_model(fsaverage, tmp_path, capsys):
     back = FaceModel.read(tmp_path / "fs")
     assert back.host.n_elements == 160 and set(back.muscles) == set(MUSCLE_NAMES)
     assert '"volume_mm3"' in capsys.readouterr().out
+
+
+def test_model_landmarks_from_a_user_file_place_the_model(fsaverage, tmp_path):
+    """model.landmarks: a user's positions on the head (here the mouth's left corner 8 mm further left) are
+    projected onto its skin, become the model's landmarks and move the muscles placed by them."""
+    import yaml
+
+    from facemorph.io.landmarks import write_landmarks
+    from facemorph.run import _load_model
+    from facemorph.runconfig import load_config
+
+    _, default = fsaverage
+    pos0 = default.landmark_positions()
+    left = default.chart.frame[1]
+    target = pos0["cheilion_left"] + 8.0 * left
+    write_landmarks({"mouth_left": target, "nasion": pos0["nasion"]}, tmp_path / "lm.csv")  # aliases accepted
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump({"model": {"builtin": "fsaverage", "landmarks": "lm.csv"},
+                                                        "scan": {"dataset": "james"}}))
+    cfg = load_config(tmp_path / "run.yaml")
+    assert cfg.model.landmarks == str(tmp_path / "lm.csv")
+    model = _load_model(cfg)
+    got = model.landmarks["cheilion_left"]
+    head, _ = fsaverage
+    on_skin = trimesh.proximity.closest_point(trimesh.Trimesh(head.vertices, head.triangles, process=False),
+                                              target[None])[0][0]
+    assert np.linalg.norm(got - on_skin) < 2.0  # the given point projected onto the skin (8 mm from the estimate)
+    assert np.linalg.norm(got - pos0["cheilion_left"]) > 6.0
+    moved = float((model.muscles["orbicularis_oris"].params - default.muscles["orbicularis_oris"].params).abs().max())
+    assert moved > 1.0
+    # only the fsaverage builtin takes it
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump({"model": {"builtin": "shell", "landmarks": "lm.csv"},
+                                                       "scan": {"dataset": "james"}}))
+    with pytest.raises(ConfigError, match="model.landmarks"):
+        load_config(tmp_path / "bad.yaml")
 
 
 @pytest.mark.network
