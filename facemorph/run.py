@@ -303,7 +303,9 @@ def _real_scan(cfg: RunConfig, model: _Model):
     if s.dataset:
         from . import data
 
-        scan, lms = (data.james() if s.dataset == "james" else data.mean_face(units=s.units))
+        loaders = {"james": data.james, "mean_face": lambda: data.mean_face(units=s.units),
+                   "afm_template": data.afm_template, "mediapipe_face": data.mediapipe_face}
+        scan, lms = loaders[s.dataset]()
         desc = f"dataset {s.dataset}"
     else:
         scan, lms = read_scan(s.path, units=s.units), None

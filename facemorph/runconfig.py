@@ -13,7 +13,8 @@ A run config has these sections (every key optional; defaults below)::
       field: coordinates
     scan:                         # the skin data: exactly one of path, dataset, synthetic
       path: scan.ply              # .ply .obj .stl .off .xyz .pcd .pts
-      dataset: james              # james | mean_face (real scans fetched by facemorph.data)
+      dataset: james              # james | mean_face | afm_template | mediapipe_face (real faces fetched by
+                                  # facemorph.data; the last two are average-face templates)
       units: auto                 # auto | mm | m | cm | um
       landmarks: scan.ljson       # scan landmarks (in the scan file's units), for registration
       max_points: null            # keep at most this many points (seeded random subset)
@@ -233,7 +234,7 @@ class RunConfig:
 #: Keys whose values are checked against a fixed set of choices.
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.builtin": ("shell", "fsaverage"),
-    "scan.dataset": ("james", "mean_face"),
+    "scan.dataset": ("james", "mean_face", "afm_template", "mediapipe_face"),
     "scan.units": ("auto", "mm", "m", "cm", "um"),
     "scan.synthetic.case": ("sag", "cheek"),
     "transfer.outside": ("error", "nearest", "extrapolate"),
