@@ -20,8 +20,6 @@ fit:
   exclude_boundary: auto   # points beyond the skin's edge: kept where the scan ends there, excluded where it goes
                            # on (hair, neck, ears)
   max_outer: 8
-  volume_local: 2          # the default 0.5 inverted 6 host elements in round 1 (ids 5, 6, 84, 86-88) on this
-                           # face; 2 keeps every Jacobian positive (measured, docs/validation.md)
 transfer:
   outside: error           # every fsaverage muscle embeds inside the host
 output:

@@ -20,8 +20,6 @@ fit:
   exclude_boundary: auto   # points beyond the skin's edge: kept where the scan ends there, excluded where it goes
                            # on (hair, neck, ears)
   max_outer: 8
-  volume_local: 2          # the default 0.5 inverted host element 105 in round 1 (it holds the subnasale, stomion
-                           # and cheilion_left landmarks); 2 keeps every Jacobian positive (measured)
 transfer:
   outside: error           # every fsaverage muscle embeds inside the host
 output:

@@ -294,6 +294,58 @@ def fsaverage_head(version: str = MNE_VERSION) -> FsaverageHead:
 
 __all__ += ["MNE_VERSION", "FsaverageHead", "mne_wheel", "mne_file", "fsaverage_head"]
 
+#: Bump when the way :func:`fsaverage_atlas_landmarks` places the landmarks changes (its cache key).
+ATLAS_VERSION = 1
+
+
+def fsaverage_atlas_landmarks(shape=(10, 8, 2), thickness: float = 12.0) -> dict[str, np.ndarray]:
+    """fsaverage's facial landmarks placed from a real face: menpo3d's mean face (``template.ply``, with 68
+    hand-placed iBUG landmarks) registered onto the fsaverage face model's skin.
+
+    fsaverage's scalp is an MRI average with no nose tip or lips to find (``docs/landmarks.md``); its model
+    gives nasion, lpa and rpa and estimates the rest from proportions, which put the mouth ~10 mm too high
+    and the menton ~10 mm too low against four real faces. Here the mean face is registered to that first
+    model (a similarity on their shared landmarks, least median of squares, then ICP on the skin) and its
+    canonical landmarks, mapped into fsaverage's frame, are returned (mm) for :func:`facemorph.template.
+    fsaverage_face_model` to project onto the skin. Validated on faces not used here (james, the AFM
+    template, MediaPipe's face): ``bench/landmarks.py``. Cached in :func:`cache_dir` (JSON) per MNE, menpo3d
+    and atlas version and model shape.
+    """
+    import json
+    import warnings
+
+    from .io.atomic import atomic_write_text
+    from .registration import RegistrationOptions, register
+    from .template import _CANONICAL, build_face_model, canonical_landmarks
+
+    shape = tuple(int(n) for n in shape)
+    key = f"fsaverage-atlas-v{ATLAS_VERSION}-mne{MNE_VERSION}-menpo3d{MENPO3D_VERSION}-{'x'.join(map(str, shape))}-" \
+          f"{float(thickness):g}.json"
+    path = cache_dir() / key
+    if path.is_file():
+        try:
+            return {k: np.asarray(v, dtype=np.float64) for k, v in json.loads(path.read_text(encoding="utf-8")).items()}
+        except (OSError, ValueError):
+            pass  # a damaged cache: computed again
+    head = fsaverage_head()
+    first = build_face_model(head.vertices, head.triangles, landmarks=dict(head.fiducials), shape=shape,
+                             thickness=thickness, muscles=False)
+    model_lms = first.landmark_positions()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the mean face's units (µm) are detected and said once elsewhere
+        scan, lms = mean_face()
+    atlas = canonical_landmarks(lms)
+    shared = {k: atlas[k] for k in model_lms if k in atlas}
+    T = register(scan, shared, {k: model_lms[k] for k in shared}, model=first.host,
+                 options=RegistrationOptions(scale=True, icp=True, strict_names=False, icp_max_distance=10.0))
+    log.info("fsaverage atlas landmarks: menpo3d's mean face registered onto fsaverage's skin: %s", T)
+    out = {k: T.apply_points(np.asarray(atlas[k], dtype=np.float64)[None])[0] for k in _CANONICAL if k in atlas}
+    atomic_write_text(path, json.dumps({k: v.tolist() for k, v in out.items()}) + "\n")
+    return out
+
+
+__all__ += ["ATLAS_VERSION", "fsaverage_atlas_landmarks"]
+
 
 # ------------------------------------------------------------------------------ the two templates (averages)
 #: The ``autofacemonker`` release whose wheel holds the AFM template.

@@ -674,6 +674,13 @@ class RegistrationOptions:
             well fixed; below it (four eye corners, once the nose and mouth are rejected) the landmark fit is
             refined by ICP on the surface when a model and scan points are given, else refused.
         strict_names: a scan landmark that the model lacks is an error (else it is left out).
+        max_rms_ratio: the landmarks must correspond: after the landmark fit, their RMS residual (over those
+            kept) may be at most this fraction of the model landmarks' RMS distance from their centroid (the
+            face's size in landmarks). Beyond it (wrong names, another landmark order, a mirrored set) the
+            registration is refused with the worst landmarks named, rather than passed on to a fit. Measured:
+            james on the fsaverage model (whose landmarks are mostly estimated) 0.15 (6.3 mm over a 41 mm
+            spread); james's landmarks named in their file's order instead of iBUG-68's 0.82 (that fit
+            inverted elements).
         icp: refine by ICP when a model surface is given.
         icp_max_distance, icp_kernel, icp_kernel_k, icp_max_iterations: see :func:`icp`.
         icp_region: model landmark names whose neighbourhoods (``icp_region_radius``) form the rigid region
@@ -690,6 +697,7 @@ class RegistrationOptions:
     collinear_tol: float = 1e-3
     spread_tol: float = 0.15
     strict_names: bool = True
+    max_rms_ratio: float = 0.35
     icp: bool = True
     icp_max_distance: float = 5.0
     icp_kernel: str = "tukey"
@@ -710,7 +718,7 @@ class RegistrationOptions:
 
         finite("threshold", self.threshold, True, optional=True)
         finite("icp_kernel_k", self.icp_kernel_k, True, optional=True)
-        for name in ("min_threshold", "collinear_tol"):
+        for name in ("min_threshold", "collinear_tol", "max_rms_ratio"):
             finite(name, getattr(self, name), False)
         for name in ("icp_max_distance", "icp_region_radius"):
             finite(name, getattr(self, name), True)
@@ -797,6 +805,17 @@ def register(
         return r, float(np.sqrt(np.mean(r[inl] ** 2)))
 
     r_lm, rms_lm = lm_stats(T_lm)
+    kept_dst = np.asarray(dst)[np.asarray(inl, dtype=bool)]
+    size = float(np.sqrt(np.mean(np.sum((kept_dst - kept_dst.mean(0)) ** 2, axis=1)))) if len(kept_dst) else 0.0
+    if o.max_rms_ratio > 0 and size > 0 and rms_lm > o.max_rms_ratio * size:
+        worst = sorted(((float(v), k) for k, v, i in zip(names, r_lm, inl) if i), reverse=True)[:4]
+        raise LandmarkError(
+            f"the landmarks do not correspond: after the best {'similarity' if o.scale else 'rigid'} fit their RMS "
+            f"residual is {rms_lm:.3g} mm, {rms_lm / size:.2f} of their spread ({size:.3g} mm RMS from their "
+            f"centroid; max_rms_ratio {o.max_rms_ratio:g}); worst: "
+            + ", ".join(f"{k} {v:.3g} mm" for v, k in worst)
+            + ". Are the names (or the landmark order, e.g. iBUG-68) and the left/right sides the model's?",
+            [k for _, k in worst])
     stages = {
         "landmarks": {
             "matrix": T_lm.matrix.tolist(),

@@ -11,7 +11,8 @@ directory (default ``runs/<name>-<YYYYmmdd-HHMMSS>``)::
     checkpoint.pt          after every round (atomic): host parameters, round, history, convergence
     scan_points.npy        the data points in the model's frame (after registration); transform.json if any
     scan_registered.exf    the same as a Zinc data-point file (points in the fitted group, landmarks as named
-                           markers) and scan_registered.ply: to overlay scan and fit in cmgui/Zinc or ParaView
+                           markers), scan_registered.ply and .vtp (and scan_landmarks.vtp, named): to overlay
+                           scan and fit in cmgui/Zinc or ParaView
     reference/             the reference host and muscles (EX)
     host.exf .vtu          the customized host (the .vtu with point data ``displacement``)
     host_<group>.vtp       its fitted surface, point data ``projection_error`` and ``displacement``
@@ -1120,7 +1121,9 @@ def _converged_under(rec: Mapping, opts: FitOptions, stored: bool) -> bool:
 def _write_registered_scan(cfg: RunConfig, inp: Inputs, d: Path) -> None:
     """The scan as the fit sees it (the model's frame, mm), to overlay on the fit: ``scan_registered.exf`` (a
     Zinc data-point file: the points in a group named as the fitted face group, the landmarks as named
-    markers; cmgui/Zinc and scaffoldfitter read it) and ``scan_registered.ply`` (ParaView, MeshLab)."""
+    markers; cmgui/Zinc and scaffoldfitter read it), ``scan_registered.ply`` (MeshLab, ParaView) and
+    ``scan_registered.vtp`` (ParaView: the points as vertices, and the landmarks as a second file
+    ``scan_landmarks.vtp`` with their names in a ``name`` array)."""
     from .io.atomic import atomic_write
     from .io.exformat import write_datapoints
 
@@ -1134,6 +1137,16 @@ def _write_registered_scan(cfg: RunConfig, inp: Inputs, d: Path) -> None:
         atomic_write(d / "scan_registered.ply", lambda tmp: cloud.export(tmp, file_type="ply"))
     except ImportError:  # pragma: no cover - trimesh is a dependency
         pass
+    try:
+        import pyvista as pv
+    except ImportError:  # pyvista is the 'vis' extra: without it, no .vtp
+        return
+    poly = pv.PolyData(pts)  # one vertex cell a point: ParaView shows them as points
+    atomic_write(d / "scan_registered.vtp", lambda tmp: poly.save(tmp, binary=True))
+    if markers:
+        lm = pv.PolyData(np.stack([np.asarray(v, dtype=np.float64) for v in markers.values()]))
+        lm.point_data["name"] = np.array(list(markers), dtype=str)
+        atomic_write(d / "scan_landmarks.vtp", lambda tmp: lm.save(tmp, binary=True))
 
 
 def _subject_frame(cfg: RunConfig, inp: Inputs, fitted: HermiteMesh, moved: dict, d: Path) -> list[Path]:

@@ -38,7 +38,8 @@ _MESH = ("exf", "vtu", "vtp", "ply", "obj", "stl")
 #: module notes list the files; ERROR.json is a failed batch subject's).
 OUTPUT_PATTERNS: tuple[str, ...] = (
     MARKER, RUN_LOCK, "config.resolved.yaml", "versions.json", "run.log", "metrics.jsonl", "checkpoint.pt",
-    "scan_points.npy", "transform.json", "scan_registered.exf", "scan_registered.ply", "metrics.json",
+    "scan_points.npy", "transform.json", "scan_registered.exf", "scan_registered.ply", "scan_registered.vtp",
+    "scan_landmarks.vtp", "metrics.json",
     "metrics.md", "DONE", "FAILED", "ERROR.json",
     "reference/host.exf", "reference/muscles/*.exf", "subject/host.exf", "subject/muscles/*.exf",
     "figures/*.png",

@@ -1541,18 +1541,31 @@ def _material_point(shape, s1: float, s2: float, s3: float) -> tuple[int, np.nda
     return e, np.asarray(xi, dtype=np.float64)
 
 
-def fsaverage_face_model(**kw) -> FaceModel:
+def fsaverage_face_model(atlas: bool = True, **kw) -> FaceModel:
     """:func:`build_face_model` on MNE's fsaverage head (``mne`` wheel, fetched once into the cache; the
     MRI-derived average scalp, 2,033 vertices, in mm) with its fiducials (nasion, lpa, rpa) as landmarks.
 
-    Keyword arguments go to :func:`build_face_model` (``landmarks`` given there are added to the fiducials).
+    With ``atlas`` (the default) the other facial landmarks come from a real face registered onto it
+    (:func:`facemorph.data.fsaverage_atlas_landmarks`: menpo3d's mean face), not from proportions; their
+    ``landmark_sources`` say ``"atlas"``. Keyword arguments go to :func:`build_face_model`; ``landmarks``
+    given there win over both.
     """
-    from .data import fsaverage_head
+    from .data import fsaverage_atlas_landmarks, fsaverage_head
 
     head = fsaverage_head()
     lms = dict(head.fiducials)
-    lms.update(kw.pop("landmarks", None) or {})
+    placed: set[str] = set()
+    if atlas:
+        a = fsaverage_atlas_landmarks(kw.get("shape", (10, 8, 2)), kw.get("thickness", 12.0))
+        placed = {k for k in a if k not in lms}
+        lms.update({k: v for k, v in a.items() if k in placed})
+    user = canonical_landmarks(kw.pop("landmarks", None) or {})
+    lms.update(user)
     model = build_face_model(head.vertices, head.triangles, landmarks=lms, **kw)
+    src = model.info.get("landmark_sources", {})
+    for k in placed - set(user):
+        if src.get(k) == "given":
+            src[k] = "atlas"
     model.info["source"] = "mne fsaverage-head.fif"
     return model
 

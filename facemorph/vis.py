@@ -265,34 +265,49 @@ def muscle_figure(
     resolution: int = 4,
     window_size: Sequence[int] = (1200, 900),
     cmap: str = "plasma",
+    views: Sequence[str] | None = None,
 ) -> Path:
     """The customized muscles coloured by ``values[name](elements, xi)`` (one colour scale for all), the
-    reference muscles as grey wireframes, inside the host's translucent ``group`` surface. With ``focus``,
-    only that muscle is drawn and framed."""
+    reference muscles as grey wireframes, inside the host's translucent ``group`` surface.
+
+    ``views`` are panels side by side: ``"front"`` (along the group's mean outward normal), ``"side"`` (from
+    the subject's left: 90° about the vertical), ``"oblique"`` (35° round, 20° up: muscles move mostly along
+    a frontal view's axis, so this shows them against their reference wireframes). Default: front and side
+    for all muscles, oblique for one. With ``focus``, only that muscle is drawn and framed."""
     names = [focus] if focus is not None else list(muscles)
     for n in names:
         if n not in muscles:
             raise MeshError(f"no muscle {n!r}; muscles are {sorted(muscles)}")
-    pv, pl = _plotter(window_size)
-    # Muscles move mostly along the view axis of a frontal view: look obliquely to see them against their
-    # reference wireframes.
-    direction = _oblique(view_direction(host, group))
+    views = list(views) if views is not None else (["oblique"] if focus is not None else ["front", "side"])
+    front = view_direction(host, group)
+    up = np.array([0.0, 0.0, 1.0]) if abs(float(front[2])) < 0.95 else np.array([0.0, 1.0, 0.0])
+    side = np.cross(up, front)
+    side = side / np.linalg.norm(side) if np.linalg.norm(side) > 0 else np.array([1.0, 0.0, 0.0])
+    dirs = {"front": front, "side": side, "oblique": _oblique(front)}
+    bad = [v for v in views if v not in dirs]
+    if bad or not views:
+        raise ValueError(f"views must be some of {sorted(dirs)}, got {views}")
+    pv, pl = _plotter(window_size, shape=(1, len(views)))
     skin = surface_polydata(host, group, resolution)
     polys = {n: surface_polydata(muscles[n], None, resolution, {"value": values[n]}) for n in names}
+    refs = {n: surface_polydata(muscles_reference[n], None, max(2, resolution // 2)) for n in names}
     hi = max(float(np.nanmax(p.point_data["value"])) if len(p.point_data["value"]) else 0.0 for p in polys.values())
     clim = [0.0, hi if hi > 0 else 1.0]
-    pl.add_mesh(skin, color="wheat", opacity=0.1 if focus is None else 0.06, smooth_shading=True)
-    for i, n in enumerate(names):
-        ref = surface_polydata(muscles_reference[n], None, max(2, resolution // 2))
-        pl.add_mesh(ref, style="wireframe", color="black", opacity=0.35, line_width=1)
-        pl.add_mesh(polys[n], scalars="value", cmap=cmap, clim=clim, smooth_shading=True,
-                    scalar_bar_args=_bar(label), show_scalar_bar=(i == 0))
-        pl.add_point_labels(np.asarray(polys[n].center)[None] + 2.0 * direction[None], [n], font_size=14,
-                            text_color="black", shape_opacity=0.0, show_points=False, always_visible=True)
-    title = f"{focus}: {label}" if focus is not None else f"muscles: {label}"
-    pl.add_text(title, font_size=12, color="black", position="upper_left")
-    frame = polys[focus] if focus is not None else skin
-    _camera(pl, frame, direction, zoom=1.15 if focus is None else 0.9)
+    for k, view in enumerate(views):
+        pl.subplot(0, k)
+        direction = dirs[view]
+        pl.add_mesh(skin, color="wheat", opacity=0.12 if focus is None else 0.06, smooth_shading=True)
+        for i, n in enumerate(names):
+            pl.add_mesh(refs[n], style="wireframe", color="black", opacity=0.35, line_width=1)
+            pl.add_mesh(polys[n].copy(), scalars="value", cmap=cmap, clim=clim, smooth_shading=True,
+                        scalar_bar_args=_bar(label), show_scalar_bar=(i == 0 and k == 0))
+            if view != "side":  # the side view's labels would pile up on one another
+                pl.add_point_labels(np.asarray(polys[n].center)[None] + 2.0 * direction[None], [n], font_size=12,
+                                    text_color="black", shape_opacity=0.0, show_points=False, always_visible=True)
+        title = f"{focus}: {label}" if focus is not None else f"muscles: {label}"
+        pl.add_text(f"{title} ({view})" if k == 0 else view, font_size=11, color="black", position="upper_left")
+        frame = polys[focus] if focus is not None else skin
+        _camera(pl, frame, direction, zoom=1.15 if focus is None else 0.9)
     return _screenshot(pl, path)
 
 

@@ -86,7 +86,11 @@ def test_muscle_figures(fitted, tmp_path):
     host, muscles, res, moved, case = fitted
     values = {n: (lambda r, m: lambda el, xi: (m.evaluate(el, xi) - r.evaluate(el, xi)).norm(dim=-1))(muscles[n], moved[n])
               for n in muscles}
-    _picture(vis.muscle_figure(res.mesh, muscles, moved, values, tmp_path / "m.png", window_size=(640, 480)))
+    img = _picture(vis.muscle_figure(res.mesh, muscles, moved, values, tmp_path / "m.png", window_size=(960, 450)))
+    left, right = img[:, :480], img[:, 480:]
+    assert np.abs(left.astype(int) - right.astype(int)).mean() > 3  # front and side views differ
+    with pytest.raises(ValueError, match="views"):
+        vis.muscle_figure(res.mesh, muscles, moved, values, tmp_path / "v.png", views=["top"])
     _picture(vis.muscle_figure(res.mesh, muscles, moved, values, tmp_path / "z.png", focus="zygomaticus",
                                window_size=(640, 480)))
     with pytest.raises(Exception, match="no muscle"):
