@@ -23,8 +23,13 @@ def read_points(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]
     if suffix == ".npy":
         try:
             a = np.load(p, allow_pickle=False)
-        except ValueError as exc:
-            raise FileFormatError(p, None, f"not a numeric .npy array ({exc})") from None
+        except (ValueError, EOFError) as exc:  # EOFError: an empty or cut file
+            size = p.stat().st_size
+            what = "an empty file (0 bytes)" if size == 0 else f"not a numeric .npy array ({exc})"
+            raise FileFormatError(p, None, f"{what}") from None
+        if not isinstance(a, np.ndarray) or a.dtype.kind not in "biuf":
+            raise FileFormatError(p, None, f"not a numeric .npy array (dtype {getattr(a, 'dtype', type(a).__name__)}); "
+                                           "expected (N, 3) floats")
         if a.ndim != 2 or a.shape[1] not in (3, 6):
             raise FileFormatError(p, None, f"expected an (N, 3) or (N, 6) array, got shape {a.shape}")
         pts, nrm = a[:, :3].astype(np.float64), (a[:, 3:].astype(np.float64) if a.shape[1] == 6 else None)

@@ -347,6 +347,15 @@ def _read_ply(p: Path):
     except Exception as exc:  # trimesh raises ValueError/KeyError/... on malformed files
         raise FileFormatError(p, None, f"malformed PLY: {type(exc).__name__}: {exc}") from exc
     raw = kw.get("metadata", {}).get("_ply_raw", {})
+    for name, el in raw.items():  # trimesh's ASCII reader returns what is there when the file ends early
+        if not isinstance(el, dict) or not isinstance(el.get("length"), (int, np.integer)):
+            continue
+        data = el.get("data")
+        cols = list(data.values()) if isinstance(data, dict) else [data]
+        got = min((len(c) for c in cols if hasattr(c, "__len__")), default=None)
+        if got is not None and got < el["length"]:
+            raise FileFormatError(p, None, f"truncated PLY: the header declares {el['length']} {name} elements, the "
+                                           f"file holds {got}")
     vert = raw.get("vertex", {}).get("data")
     # trimesh gives a structured array for binary PLY and a dict of (N, 1) arrays for ASCII PLY.
     if hasattr(vert, "dtype") and vert.dtype.names is not None:
@@ -380,6 +389,21 @@ def _read_ply(p: Path):
     return pts, normals, colors, faces
 
 
+def _not_stl(p: Path) -> str:
+    """Why ``p`` is neither a binary nor an ASCII STL: empty, a binary STL cut short, or not STL at all."""
+    size = p.stat().st_size
+    if size == 0:
+        return "an empty file (0 bytes)"
+    if size >= 84:
+        with open(p, "rb") as fh:
+            head = fh.read(84)
+        n = int(np.frombuffer(head[80:84], dtype="<u4")[0])
+        if size < 84 + 50 * n and not head.lstrip().lower().startswith(b"solid"):
+            return (f"truncated binary STL: its header says {n} triangles ({84 + 50 * n} bytes), the file has {size} "
+                    "bytes")
+    return "not an STL file (neither a binary STL whose size matches its triangle count nor an ASCII solid ... endsolid)"
+
+
 def _read_stl(p: Path):
     trimesh = require("trimesh", "vis", "reading STL scans")
     try:
@@ -387,6 +411,13 @@ def _read_stl(p: Path):
             kw = trimesh.exchange.stl.load_stl(fh)
     except Exception as exc:
         raise FileFormatError(p, None, f"malformed STL: {type(exc).__name__}: {exc}") from exc
+    if "vertices" not in kw:  # trimesh's ASCII reader: {"geometry": {solid name: kwargs}}, empty when none was found
+        solids = [g for g in (kw.get("geometry") or {}).values() if isinstance(g, dict) and "vertices" in g]
+        if not solids:
+            raise FileFormatError(p, None, _not_stl(p))
+        offsets = np.cumsum([0] + [len(g["vertices"]) for g in solids])
+        kw = {"vertices": np.concatenate([np.asarray(g["vertices"]).reshape(-1, 3) for g in solids]),
+              "faces": np.concatenate([np.asarray(g["faces"]).reshape(-1, 3) + o for g, o in zip(solids, offsets)])}
     v = np.asarray(kw["vertices"], dtype=np.float64).reshape(-1, 3)
     f = np.asarray(kw["faces"], dtype=np.int64).reshape(-1, 3)
     if len(v) == 0:
