@@ -245,7 +245,7 @@ def _cmd_fit_surface(args) -> int:
     import torch
 
     from .config import apply_overrides, parse_overrides
-    from .fit import FitOptions, fit_surface
+    from .fit import FitError, FitOptions, fit_surface
     from .threads import resolve
 
     overrides = parse_overrides(args.overrides)
@@ -264,6 +264,7 @@ def _cmd_fit_surface(args) -> int:
         print(f"facemorph: {args.points}: {len(pts)} points; fitting a random subset of {len(keep)} (--max-points)",
               file=sys.stderr)
         pts, normals = pts[keep], None if normals is None else normals[keep]
+    _check_fit_memory(args.points, len(pts))
     landmarks = _fit_surface_landmarks(args, mesh, options.group, markers)
     bar = None
     if not args.quiet and sys.stderr.isatty():
@@ -282,6 +283,10 @@ def _cmd_fit_surface(args) -> int:
             mesh, torch.as_tensor(pts), options, normals=None if normals is None else torch.as_tensor(normals),
             landmarks=landmarks, callback=progress, threads=args.threads,
         )
+    except FitError:
+        raise
+    except FacemorphError as exc:  # the data against the mesh (units, frame, no usable point): name both files
+        raise FacemorphError(f"fitting {args.points} to {args.mesh}: {exc}") from exc
     finally:
         if bar is not None:
             bar.close()
@@ -299,6 +304,17 @@ def _cmd_fit_surface(args) -> int:
             + (f"; landmarks {lm['rms_before']:.3g} -> {lm['rms_after']:.3g} mm RMS ({len(lm['names'])})" if lm else "")
         )
     return 0
+
+
+def _check_fit_memory(points: str, n: int) -> None:
+    """A fit of ``n`` points from file ``points`` fits in the memory this machine has (checked before the fit),
+    else a :class:`~facemorph.resources.ResourceError` saying how many points --max-points could keep."""
+    from .resources import BYTES_PER_POINT, USABLE_SHARE, available_memory, check_memory, fit_memory
+
+    avail = available_memory()
+    fits = max(int(USABLE_SHARE * avail / BYTES_PER_POINT), 1) if avail else n
+    check_memory(fit_memory(n), f"{points}: a fit of its {n} points",
+                 f"fit a random subset with --max-points M (about {fits} points fit)")
 
 
 def _check_output(path: str, suffixes: Sequence[str] | None = None, what: str = "-o") -> None:
@@ -469,8 +485,8 @@ class _Parser(argparse.ArgumentParser):
     """argparse with usage errors in one line (the error, then the command's usage)."""
 
     def error(self, message: str):  # noqa: D401 - argparse's hook
-        usage = " ".join(self.format_usage().split())
-        self.exit(2, f"{self.prog}: error: {message} ({usage})\n")
+        usage = " ".join(self.format_usage().split())  # names the subcommand: "usage: facemorph synthetic ..."
+        self.exit(2, f"facemorph: error: {message} ({usage})\n")
 
 
 def _number(kind: type, low: float | None = None, strict: bool = False, high: float | None = None):

@@ -176,7 +176,7 @@ def _build_model(cfg: RunConfig) -> _Model:
         fm = tpl.fsaverage_face_model() if m.builtin else tpl.FaceModel.read(m.folder)
         return _Model(fm.host, dict(fm.muscles), _face_model_landmarks(fm), m.builtin or m.folder,
                       getattr(tpl, "canonical_landmarks", None))
-    host = read_mesh(m.host, field=m.field)
+    host = _read_checked(m.host, m.field, "model.host")
     muscles: dict[str, HermiteMesh] = {}
     for p in m.muscles:
         path = Path(p)
@@ -184,8 +184,22 @@ def _build_model(cfg: RunConfig) -> _Model:
         for f in files:
             if f.stem in muscles:
                 raise ConfigError(f"{cfg.where('model.muscles')}: model.muscles: two muscles named {f.stem!r} ({f})")
-            muscles[f.stem] = read_mesh(f, field=m.field)
+            muscles[f.stem] = _read_checked(f, m.field, "model.muscles")
     return _Model(host, muscles, None, m.host)
+
+
+def _read_checked(path, field: str, key: str) -> HermiteMesh:
+    """A model mesh read from ``path``; an inverted one is refused here, naming the file (before any run
+    directory is made), not by the fit later."""
+    from .errors import InvertedElementError
+    from .io import read_mesh
+
+    mesh = read_mesh(path, field=field)
+    try:
+        mesh.check_inverted()
+    except InvertedElementError as exc:
+        raise InvertedElementError(f"{key} {path}: {exc} (a model mesh must not be inverted)", exc.elements) from None
+    return mesh
 
 
 # ------------------------------------------------------------------------------------------------ scan
