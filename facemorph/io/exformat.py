@@ -1062,6 +1062,7 @@ def _build(regions: dict[str, _Region], field: str, path: str) -> HermiteMesh:
                 element_nodes[members_a, b] = ni[:, block[0], 0]
             elif enodes.shape[1]:  # only zero functions: fall back on the element's node list
                 element_nodes[members_a, b] = node_index(enodes[:, min(b, enodes.shape[1] - 1)]).clip(0)
+    _check_complete(region, elements, mesh_nodes, field, dim, path)
     # A term scaled by 0 is no term: drop it (terms keep their order), so the map is canonical, as written.
     nonzero = dof_coef != 0
     order = np.argsort(~nonzero, axis=-1, kind="stable")
@@ -1105,6 +1106,26 @@ def _build(regions: dict[str, _Region], field: str, path: str) -> HermiteMesh:
     mesh.groups = _mesh_groups(region, elements, mesh)
     mesh.markers = _markers(region, mesh)
     return mesh
+
+
+def _check_complete(region: _Region, elements: list[_Element], mesh_nodes: list[_Node], field: str, dim: int,
+                    path: str) -> None:
+    """A file cut on a record boundary parses, as a smaller mesh: refuse it. Zinc writes the nodes, then the face
+    elements, then the elements that use them (and the groups last), so a file that ends early has coordinate
+    nodes no element uses, or face elements no element lists. (Marker nodes, with an element_xi location, are
+    not mesh nodes.)"""
+    used = {int(n) for e in elements for n in e.fields[field][1]}
+    unused = sorted(n.id for n in mesh_nodes if n.id not in used and "marker_location" not in n.fields)
+    listed = {f for e in elements for f in (e.faces or ())}
+    faces = region.meshes.get(dim - 1, {}) if dim > 1 else {}
+    orphan = sorted(fid for fid, f in faces.items() if fid not in listed and not f.fields) if listed else []
+    if not unused and not orphan:
+        return
+    last = max(elements, key=lambda e: e.line)
+    what = (f"{len(unused)} node(s) with field {field!r} (identifiers {_ranges(unused[:20])}) that no element uses"
+            if unused else f"{len(orphan)} face element(s) (identifiers {_ranges(orphan[:20])}) that no element lists")
+    raise FileFormatError(path, last.line, f"{what}: the file looks cut short after element {last.id} ({len(elements)} "
+                                           f"{dim}-D elements read); a complete mesh uses every node and face it defines")
 
 
 def _mesh_groups(region: _Region, elements: list[_Element], mesh: HermiteMesh) -> dict[str, MeshGroup]:
@@ -1256,6 +1277,7 @@ def read_ex(path: str | os.PathLike, field: str = "coordinates", elem_path: str 
     p = Path(path)
     files = _legacy_pair(p, elem_path)
     regions: dict[str, _Region] = {}
+    no_newline: list[Path] = []
     for f in files:
         try:
             text = f.read_text(encoding="utf-8", errors="replace")
@@ -1266,7 +1288,12 @@ def read_ex(path: str | os.PathLike, field: str = "coordinates", elem_path: str 
         if not text.strip():
             raise FileFormatError(f, 1, "empty file (truncated?)")
         _Parser(str(f), text, regions).parse()
-    return _build(regions, field, str(files[-1] if len(files) > 1 else p))
+        if not text.endswith("\n"):  # Zinc ends every line: the last number may have lost its end
+            no_newline.append(f)
+    mesh = _build(regions, field, str(files[-1] if len(files) > 1 else p))
+    for f in no_newline:  # only for a file that reads: a malformed one's error says it all, in one line
+        log.warning("%s: the file does not end with a newline: it may be truncated (its last line is read as it is)", f)
+    return mesh
 
 
 class DataPoints(NamedTuple):
