@@ -394,7 +394,7 @@ EX_CASES = {
     "cut-after-element-1": lambda t: _cut_after_element(t, 1),
     "cut-after-element-5": lambda t: _cut_after_element(t, 5),
     "cut-mid-record": _cut_mid_record,
-    "cut-in-groups": lambda t: t[: t.index("Group name: xi2_1") + 40],
+    "cut-in-groups": lambda t: t[: t.index("Group name: xi2_1") + 40],  # ends in "Node g"
     "zero-bytes": lambda t: "",
     "group-names-undefined-element": lambda t: t.replace("Element group:\n1..6\n", "Element group:\n1..7\n"),
 }

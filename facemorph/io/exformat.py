@@ -160,6 +160,7 @@ class _Cursor:
 
     def __init__(self, path: str, text: str) -> None:
         self.path = path
+        self.text = text
         self.lines = text.splitlines()
         self.i = 0
         self.c = 0
@@ -376,7 +377,9 @@ class _Parser:
                 feature = line.split(":")[0]
                 raise cur.error(f"unsupported EX feature {feature!r} (constant/indexed fields or time sequences)")
             else:
-                raise cur.error(f"unexpected text {line[:60]!r}")
+                last = cur.i == len(cur.lines) - 1 and not cur.text.endswith("\n")
+                raise cur.error(f"unexpected text {line[:60]!r}" + (" on the last line, which has no newline: the file "
+                                                                    "is cut short (truncated?)" if last else ""))
         return self.regions
 
     def _ensure_region(self, ln: int) -> _Region:

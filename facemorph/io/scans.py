@@ -398,7 +398,7 @@ def _not_stl(p: Path) -> str:
         with open(p, "rb") as fh:
             head = fh.read(84)
         n = int(np.frombuffer(head[80:84], dtype="<u4")[0])
-        if size < 84 + 50 * n and not head.lstrip().lower().startswith(b"solid"):
+        if size < 84 + 50 * n <= 100 * size and not head.lstrip().lower().startswith(b"solid"):
             return (f"truncated binary STL: its header says {n} triangles ({84 + 50 * n} bytes), the file has {size} "
                     "bytes")
     return "not an STL file (neither a binary STL whose size matches its triangle count nor an ASCII solid ... endsolid)"
