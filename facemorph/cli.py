@@ -283,8 +283,8 @@ def _cmd_fit_surface(args) -> int:
             mesh, torch.as_tensor(pts), options, normals=None if normals is None else torch.as_tensor(normals),
             landmarks=landmarks, callback=progress, threads=args.threads,
         )
-    except FitError:
-        raise
+    except FitError as exc:  # exit 3, naming what was fitted
+        raise FitError(f"fitting {args.points} to {args.mesh}: {exc}", exc.history, exc.elements, exc.mesh) from exc
     except FacemorphError as exc:  # the data against the mesh (units, frame, no usable point): name both files
         raise FacemorphError(f"fitting {args.points} to {args.mesh}: {exc}") from exc
     finally:
@@ -706,6 +706,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _NotRaised(logging.Filter):
+    """Drops log records of an error that is also raised (``extra={"facemorph_raised": True}``: a fit's failure,
+    logged for run.log): the CLI prints the raised error as its one line, so stderr does not show it twice."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not getattr(record, "facemorph_raised", False)
+
+
+_NOT_RAISED = _NotRaised()
+
+
 #: The longest error line the CLI prints (the rest with --verbose).
 MAX_ERROR_LINE = 500
 
@@ -738,6 +749,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     verbose = bool(getattr(args, "verbose", False))
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    for h in logging.getLogger().handlers:  # the terminal's handler: an error is printed once, by main below
+        if type(h) is logging.StreamHandler and h.stream in (sys.stderr, sys.__stderr__) and _NOT_RAISED not in h.filters:
+            h.addFilter(_NOT_RAISED)
     if not verbose:  # Dask's INFO lines (cluster start, workers) only with -v
         for name in ("distributed", "dask"):
             logging.getLogger(name).setLevel(logging.WARNING)

@@ -1264,7 +1264,7 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
             if err is not None:
                 results[b] = err
                 active[b] = False
-                log.error("%s", err)
+                log.error("%s", err, extra={"facemorph_raised": True})  # run.log keeps it; the CLI prints the error
                 continue
             mb = state.metrics[b]
             rms_prev = prev.metrics[b]["rms"]

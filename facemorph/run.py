@@ -1165,7 +1165,7 @@ def _failed(r: _Run, exc: FitError) -> None:
     from .io.atomic import atomic_write_text
 
     atomic_write_text(r.d / "FAILED", f"{exc}\n")
-    log.error("fit failed: %s", exc)
+    log.error("fit failed: %s", exc, extra={"facemorph_raised": True})  # for run.log; the CLI prints it once
 
 
 def _finish(r: _Run) -> RunResult:

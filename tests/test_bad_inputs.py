@@ -32,7 +32,7 @@ import numpy as np
 import pytest
 import yaml
 
-from facemorph.cli import main
+from facemorph.cli import _NOT_RAISED, main
 
 #: The longest stderr line a case may print (the CLI's 500 characters plus its "... (N more characters
 #: with --verbose)" tail).
@@ -48,6 +48,7 @@ class _Lines(logging.Handler):
     def __init__(self):
         super().__init__(logging.WARNING)
         self.lines: list[str] = []
+        self.addFilter(_NOT_RAISED)  # as the CLI's stderr handler: an error that is raised is printed once
 
     def emit(self, record):
         self.lines.append(f"{record.levelname} {record.name}: {record.getMessage()}")
@@ -368,6 +369,14 @@ def test_output_is_a_directory(capsys, tmp_path, data):
     check_error(rc, err, ["-o", "folder.exf", "directory"])
     assert out.is_dir() and not any(out.iterdir())
     nothing_written(tmp_path)
+
+
+def test_failed_fit_exits_3_and_writes_nothing(capsys, tmp_path, data):
+    """A fit that fails (here: made to diverge at once) is exit 3, 'facemorph: fit failed: ...', no output."""
+    out = tmp_path / "out.exf"
+    rc, _, err = _fit_surface(capsys, data, data["points"], out, "divergence_factor=1e-12")
+    check_error(rc, err, ["diverge", "points.npy", "shell.exf"], code=3)
+    nothing_written(tmp_path, out)
 
 
 # ----------------------------------------------------------------------------------------------- EX files
