@@ -178,7 +178,7 @@ def test_bad_points(capsys, tmp_path, data, case):
     nothing_written(tmp_path, out)
 
 
-@pytest.mark.parametrize("suffix", [".npy", ".csv"])
+@pytest.mark.parametrize("suffix", [".npy", ".csv"], ids=["npy", "csv"])
 def test_one_point(capsys, tmp_path, data, suffix):
     """Decided: ONE data point is a fit (exit 0; the smoothing priors carry the rest of the face), not a
     confusing shape mismatch ("shapes disagree: elements (1,1)")."""
