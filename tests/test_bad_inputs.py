@@ -343,13 +343,22 @@ def test_synthetic_bad_option(capsys, tmp_path, data, option, value):
     nothing_written(tmp_path, out)
 
 
-def test_output_unknown_suffix_found_before_the_fit(capsys, tmp_path, data):
+def test_output_unknown_suffix_found_before_the_fit(capsys, tmp_path, data, monkeypatch):
+    import facemorph.cli
+    import facemorph.fit
+
+    def no(*a, **k):
+        raise AssertionError("the output was not checked first")
+
+    monkeypatch.setattr(facemorph.fit, "fit_surface", no)
+    monkeypatch.setattr(facemorph.cli, "_read", no)  # not even the mesh is read
     out = tmp_path / "out.xyz"
     t0 = time.perf_counter()
-    rc, stdout, err = cli(capsys, "fit-surface", data["mesh"], data["points"], "-o", out, "-v")
+    rc, stdout, err = cli(capsys, "fit-surface", data["mesh"], data["points"], "-o", out)
     elapsed = time.perf_counter() - t0
-    check_error(rc, err.strip().splitlines()[-1] if rc == 2 else err, ["-o", "out.xyz", ".exf"])
+    check_error(rc, err, ["-o", "out.xyz", ".exf"])
     assert elapsed < 2.0, f"{elapsed:.2f} s: the fit ran before the output was checked"
+    assert stdout == ""
     nothing_written(tmp_path, out)
 
 
