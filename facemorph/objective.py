@@ -178,10 +178,10 @@ def quadratic_from_points(
     elements = torch.as_tensor(elements, device=mesh.device).long()
     xi = torch.as_tensor(xi, dtype=mesh.dtype, device=mesh.device)
     t = torch.as_tensor(targets, dtype=mesh.dtype, device=mesh.device)
-    if t.shape[-2:] != (M, 3):
-        t = t.reshape(*t.shape[:-1], 1, 3) if M == 1 else t
     batch = elements.shape[:-1]
     N = elements.shape[-1]
+    if M == 1 and t.shape == (*batch, N, 3):  # by the full shape: with N == 1, (..., N, 3) ends like (..., M, 3)
+        t = t[..., None, :]
     if weights is None:
         w = torch.ones(*batch, N, M, dtype=mesh.dtype, device=mesh.device)
     else:

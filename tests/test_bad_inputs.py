@@ -178,17 +178,19 @@ def test_bad_points(capsys, tmp_path, data, case):
     nothing_written(tmp_path, out)
 
 
-@pytest.mark.parametrize("suffix", [".npy", ".csv"], ids=["npy", "csv"])
-def test_one_point(capsys, tmp_path, data, suffix):
+@pytest.mark.parametrize("suffix,extra", [(".npy", []), (".csv", []), (".npy", ["data=point"])],
+                         ids=["npy", "csv", "npy-data-point"])
+def test_one_point(capsys, tmp_path, data, suffix, extra):
     """Decided: ONE data point is a fit (exit 0; the smoothing priors carry the rest of the face), not a
-    confusing shape mismatch ("shapes disagree: elements (1,1)")."""
+    confusing shape mismatch ("shapes disagree: elements (1, 1), ..." with data=point: a (1, 3) target read
+    as one point's derivatives)."""
     one = tmp_path / f"one{suffix}"
     if suffix == ".npy":
         np.save(one, data["xyz"][:1])
     else:
         np.savetxt(one, data["xyz"][:1], delimiter=",")
     out = tmp_path / "out.exf"
-    rc, stdout, err = _fit_surface(capsys, data, one, out)
+    rc, stdout, err = _fit_surface(capsys, data, one, out, *extra)
     assert rc == 0, err
     assert "shapes disagree" not in err and out.exists() and "wrote" in stdout
     nothing_written(tmp_path)
