@@ -7,6 +7,7 @@ scan points, 3 rounds with ``fit.tol=0`` so that every round runs).
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -78,7 +79,7 @@ def test_wrong_types_and_choices_name_the_key_and_file(tmp_path):
     with pytest.raises(ConfigError, match=r"fit.*max_outer and max_inner must be >= 1"):
         load_config(DEMO, ["fit.max_outer=0"])
     with pytest.raises(ConfigError, match=r"scan needs exactly one of.*scan\.path \(from command line\).*"
-                                          r"scan\.synthetic \(from .*demo\.yaml\)"):
+                                          r"scan\.synthetic \(from .*demo\.yaml:\d+\)"):
         load_config(DEMO, ["scan.path=x.ply"])
     with pytest.raises(ConfigError, match="not a section"):
         load_config(DEMO, ["seed.x=1"])
@@ -99,7 +100,7 @@ def test_includes_resolve_paths_against_their_file_and_overrides_win(tmp_path):
     assert cfg.scan.path == str(tmp_path / "exp" / "scan.ply")
     assert (cfg.fit.max_outer, cfg.fit.volume_local, cfg.seed, cfg.name) == (6, 10.0, 3, "run")
     assert cfg.where("fit.volume_local") == "command line"
-    assert cfg.where("seed") == str(tmp_path / "shared" / "base.yaml")
+    assert re.fullmatch(re.escape(str(tmp_path / "shared" / "base.yaml")) + r":\d+", cfg.where("seed"))  # file:line
     # The resolved config loads back to the same config.
     again = _yaml(tmp_path / "resolved.yaml", yaml.safe_load(dump_config(cfg)))
     assert load_config(again) == cfg
