@@ -78,7 +78,7 @@ def test_wrong_types_and_choices_name_the_key_and_file(tmp_path):
     with pytest.raises(ConfigError, match=r"fit.*max_outer and max_inner must be >= 1"):
         load_config(DEMO, ["fit.max_outer=0"])
     with pytest.raises(ConfigError, match=r"scan needs exactly one of.*scan\.path \(from command line\).*"
-                                          r"scan\.synthetic \(from .*demo\.yaml(:\d+)?\)"):
+                                          r"scan\.synthetic \(from .*demo\.yaml:\d+\)"):
         load_config(DEMO, ["scan.path=x.ply"])
     with pytest.raises(ConfigError, match="not a section"):
         load_config(DEMO, ["seed.x=1"])
