@@ -17,7 +17,10 @@ Each row records rounds, evaluations, whether and why it stopped, fit time, data
 (the RMS distance of the points to the true surface), material-point RMS and volume change; each sweep its
 growth exponent (time ∝ size^p).
 
-    python bench/fit.py [--quick] [--threads N] [--skip real_scan,curved_shell,threads]
+    python bench/fit.py [--quick] [--threads N] [--skip real_scan,curved_shell,threads] [--device cuda]
+
+``--device cuda`` fits on the GPU (the threads sweep is CPU-only and skipped there); compare its times only
+with a CPU run of the same machine.
 """
 
 from __future__ import annotations
@@ -58,7 +61,14 @@ def _row(r, t, floor=None, extra=None) -> dict:
     return row
 
 
-def _cheek(shape, n_points, threads):
+def _sync(device) -> None:
+    import torch
+
+    if device is not None and torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def _cheek(shape, n_points, threads, device=None):
     import torch
 
     from facemorph.builders import shell_mesh
@@ -67,15 +77,18 @@ def _cheek(shape, n_points, threads):
 
     torch.set_num_threads(threads)
     case = make_case("cheek", mesh=shell_mesh(tuple(shape)), n_points=n_points, seed=0)
-    fit_surface(case.mesh, case.points[:200], threads=threads)  # warm-up (lazy imports)
+    fit_surface(case.mesh, case.points[:200], threads=threads, device=device)  # warm-up (lazy imports, CUDA)
+    _sync(device)
     t = time.perf_counter()
-    r = fit_surface(case.mesh, case.points, attachments=case.attachments, truth=_material(case), threads=threads)
+    r = fit_surface(case.mesh, case.points, attachments=case.attachments, truth=_material(case), threads=threads,
+                    device=device)
+    _sync(device)
     t = time.perf_counter() - t
     return _row(r, t, None, {"elements": case.mesh.n_elements, "parameters": case.mesh.n_params,
                              "unknowns": 3 * case.mesh.n_params, "points": n_points})
 
 
-def _shell(seed, threads):
+def _shell(seed, threads, device=None):
     import tempfile
 
     import torch
@@ -88,15 +101,18 @@ def _shell(seed, threads):
     with tempfile.TemporaryDirectory() as d:
         mesh = read_ex(sphere_shell_patch(os.path.join(d, "shell.exf")))
     case = shell_case(mesh, 3000, 0.2, seed=seed)
-    fit_surface(mesh, case.points[:200], threads=threads)
+    fit_surface(mesh, case.points[:200], threads=threads, device=device)
+    _sync(device)
     t = time.perf_counter()
-    r = fit_surface(mesh, case.points, truth=lambda m: case.material_rms(m)["material_rms"], threads=threads)
+    r = fit_surface(mesh, case.points, truth=lambda m: case.material_rms(m)["material_rms"], threads=threads,
+                    device=device)
+    _sync(device)
     t = time.perf_counter() - t
     return _row(r, t, case.noise_floor, {"seed": seed, "parameters": mesh.n_params, "points": 3000,
                                          "material_rms_initial": r.metrics["material_rms_initial"]})
 
 
-def _real(threads):
+def _real(threads, device=None):
     import torch
 
     from facemorph.fit import fit_surface
@@ -107,10 +123,12 @@ def _real(threads):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg = load_config(os.path.join(root, "configs", "real_scan.yaml"))
     inp = prepare(cfg)
-    fit_surface(inp.host, inp.points[:200], cfg.fit, threads=threads)
+    fit_surface(inp.host, inp.points[:200], cfg.fit, threads=threads, device=device)
+    _sync(device)
     t = time.perf_counter()
     r = fit_surface(inp.host, inp.points, cfg.fit, attachments=inp.attachments, landmarks=inp.landmarks,
-                    threads=threads)
+                    threads=threads, device=device)
+    _sync(device)
     t = time.perf_counter() - t
     return _row(r, t, None, {"parameters": inp.host.n_params, "points": len(inp.points),
                              "points_used": r.metrics["points_used"]})
@@ -161,19 +179,21 @@ def main(argv=None) -> dict:
     ap.add_argument("--quick", action="store_true", help="small sweep (CI smoke)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--skip", default="", help="comma-separated parts to skip: real_scan, curved_shell, threads")
+    ap.add_argument("--device", default="cpu", help="where to fit: cpu (default), cuda, cuda:N")
     args = ap.parse_args(argv)
+    dev = args.device
     skip = set(filter(None, args.skip.split(",")))
     meshes = MESHES[:2] if args.quick else MESHES
     points = POINTS[:2] if args.quick else POINTS
     n_mesh_points = 1_000 if args.quick else 10_000
-    out: dict = {"bench": "fit", "threads": args.threads}
-    out["by_mesh"] = [isolated(_cheek, s, n_mesh_points, args.threads) for s in meshes]
-    out["by_points"] = [isolated(_cheek, (10, 8, 2), n, args.threads) for n in points]
+    out: dict = {"bench": "fit", "threads": args.threads, "device": dev}
+    out["by_mesh"] = [isolated(_cheek, s, n_mesh_points, args.threads, dev) for s in meshes]
+    out["by_points"] = [isolated(_cheek, (10, 8, 2), n, args.threads, dev) for n in points]
     if "curved_shell" not in skip:
-        out["curved_shell"] = [isolated(_shell, seed, args.threads) for seed in ((0,) if args.quick else (0, 1, 2))]
+        out["curved_shell"] = [isolated(_shell, seed, args.threads, dev) for seed in ((0,) if args.quick else (0, 1, 2))]
     if "real_scan" not in skip and not args.quick:
-        out["real_scan"] = isolated(_real, args.threads)
-    if "threads" not in skip and not args.quick:
+        out["real_scan"] = isolated(_real, args.threads, dev)
+    if "threads" not in skip and not args.quick and dev == "cpu":
         out["threads"] = [dict(isolated(_cheek, s, 10_000, n), threads=n) for s in ((10, 8, 2), (25, 20, 2)) for n in (1, 2)]
     out["time_exponent_elements"] = exponent(out["by_mesh"], "elements")
     out["time_exponent_points"] = exponent(out["by_points"], "points")

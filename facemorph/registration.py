@@ -677,10 +677,10 @@ class RegistrationOptions:
         max_rms_ratio: the landmarks must correspond: after the landmark fit, their RMS residual (over those
             kept) may be at most this fraction of the model landmarks' RMS distance from their centroid (the
             face's size in landmarks). Beyond it (wrong names, another landmark order, a mirrored set) the
-            registration is refused with the worst landmarks named, rather than passed on to a fit. Measured:
-            james on the fsaverage model (whose landmarks are mostly estimated) 0.15 (6.3 mm over a 41 mm
-            spread); james's landmarks named in their file's order instead of iBUG-68's 0.82 (that fit
-            inverted elements).
+            registration is refused with the worst landmarks named, rather than passed on to a fit. Measured
+            on the fsaverage model: james and two face templates 0.1–0.15 (~5 mm over a ~40 mm spread);
+            james's landmarks named in their file's order instead of iBUG-68's 0.82 (that fit inverted
+            elements).
         icp: refine by ICP when a model surface is given.
         icp_max_distance, icp_kernel, icp_kernel_k, icp_max_iterations: see :func:`icp`.
         icp_region: model landmark names whose neighbourhoods (``icp_region_radius``) form the rigid region

@@ -21,3 +21,9 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"]
     assert not errors
     assert any(p.suffix == ".png" for p in tmp_path.iterdir())
+    if path.stem == "quickstart":  # fit_surface(progress=True) shows a bar: a widget, or tqdm's text on stderr
+        bars = [o for c in nb.cells if c.cell_type == "code" and "progress=True" in c.source
+                for o in c.get("outputs", [])
+                if "application/vnd.jupyter.widget-view+json" in o.get("data", {})
+                or (o.get("name") == "stderr" and "round" in o.get("text", "") and "|" in o.get("text", ""))]
+        assert bars, "no progress bar in the fit cell's output"

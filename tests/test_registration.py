@@ -357,7 +357,12 @@ def test_james_to_mean_face(james, mean_face):
     robust = register(scan, lms, tl, options=RegistrationOptions(icp=False))
     from facemorph import data
 
-    naive = register(scan, data.james(ibug=False)[1], tl, options=RegistrationOptions(robust=False, icp=False))
+    # Paired in the file's index order (no JAMES_TO_IBUG68) the landmarks do not correspond: refused, unless
+    # the check is turned off (max_rms_ratio 0) to measure how far off they are.
+    with pytest.raises(LandmarkError, match="do not correspond"):
+        register(scan, data.james(ibug=False)[1], tl, options=RegistrationOptions(robust=False, icp=False))
+    naive = register(scan, data.james(ibug=False)[1], tl,
+                     options=RegistrationOptions(robust=False, icp=False, max_rms_ratio=0.0))
     rigid_icp = register(scan, lms, tl, model=tmpl, options=RegistrationOptions(icp=True, icp_region=IBUG68_RIGID,
                                                                                 icp_region_radius=25.0))
     rms_all = lambda T: float(np.sqrt(np.mean(np.square(list(T.residuals.values())))))
