@@ -236,6 +236,39 @@ def test_resume_after_a_kill_ends_where_an_uninterrupted_run_does(demo_run, tmp_
     assert (d / "DONE").exists() and json.loads((d / "metrics.json").read_text())["resumed_from_round"] == 1
 
 
+@pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL")
+def test_kill_9_mid_run_then_resume_ends_where_an_uninterrupted_run_does(tmp_path):
+    """A real SIGKILL of `facemorph fit` after its first checkpoint: the run directory holds a whole
+    checkpoint (atomic writes), no DONE; --resume ends at the parameters of an uninterrupted run."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    args = [*QUICK, "scan.synthetic.points=6000", "fit.max_outer=4", "fit.tol=0", "fit.decrease_tol=0", "threads=1"]
+    ref = tmp_path / "uninterrupted"
+    assert main(["fit", str(DEMO), *args, "--run-dir", str(ref), "-q"]) == 0
+    d = tmp_path / "killed"
+    env = {**os.environ, "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": str(CONFIGS.parent) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([sys.executable, "-m", "facemorph", "fit", str(DEMO), *args, "--run-dir", str(d), "-q"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while not (d / "checkpoint.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (d / "DONE").exists(), "the run ended before the kill"
+    ck = torch.load(d / "checkpoint.pt", weights_only=True)  # whole, not a torn write
+    assert 1 <= ck["round"] < 4  # (a temporary file of a write the kill cut short may remain: never read)
+    assert main(["fit", str(DEMO), *args, "--resume", "--run-dir", str(d), "-q"]) == 0
+    torch.testing.assert_close(_params(d), _params(ref), rtol=0, atol=1e-9)
+    assert (d / "DONE").exists()
+
+
 def test_resume_with_more_rounds_continues_a_finished_run(demo_run, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # default run dirs: runs/<name>-<time>, found again by --resume
     assert main(["fit", str(DEMO), *QUICK, "output.dir=null", "fit.max_outer=2", "-q"]) == 0
