@@ -139,7 +139,10 @@ def test_shipped_configs_load(name):
 
 @pytest.mark.parametrize("name", ["real_scan.yaml", "morph_subject.yaml"])
 def test_face_model_configs_say_what_is_missing(name, tmp_path, capsys, monkeypatch):
+    import facemorph.run
+
     monkeypatch.setitem(sys.modules, "facemorph.template", None)  # as in an installation without the face model
+    monkeypatch.setattr(facemorph.run, "_BUILTIN_CACHE", {})  # nor one built by an earlier test in this process
     rc = main(["fit", str(CONFIGS / name), "--run-dir", str(tmp_path / "run")])
     err = capsys.readouterr().err
     assert rc == 2 and "facemorph.template" in err and "model.builtin: fsaverage" in err
