@@ -123,7 +123,12 @@ def _real(threads, device=None):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg = load_config(os.path.join(root, "configs", "real_scan.yaml"))
     inp = prepare(cfg)
-    fit_surface(inp.host, inp.points[:200], cfg.fit, threads=threads, device=device)
+    import dataclasses
+
+    # warm-up (lazy imports, CUDA): one round on a third of the points with the landmarks (200 points alone
+    # leave a 160-element face model free to fold, which the fit rightly refuses)
+    fit_surface(inp.host, inp.points[::3], dataclasses.replace(cfg.fit, max_outer=1), landmarks=inp.landmarks,
+                threads=threads, device=device)
     _sync(device)
     t = time.perf_counter()
     r = fit_surface(inp.host, inp.points, cfg.fit, attachments=inp.attachments, landmarks=inp.landmarks,

@@ -272,6 +272,25 @@ def test_kill_9_mid_run_then_resume_ends_where_an_uninterrupted_run_does(tmp_pat
     assert (d / "DONE").exists()
 
 
+def test_without_a_terminal_fit_logs_a_line_a_round_and_q_silences_it(tmp_path):
+    """Under nohup / SLURM / a notebook's `!facemorph` (stderr not a terminal): one line a round on stderr."""
+    import os
+    import subprocess
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": str(CONFIGS.parent) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "facemorph", "fit", str(DEMO), *QUICK, "fit.max_outer=2", "fit.tol=0",
+           "fit.decrease_tol=0"]
+    r = subprocess.run([*cmd, "--run-dir", str(tmp_path / "a")], capture_output=True, text=True, env=env,
+                       stdin=subprocess.DEVNULL, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rounds = [ln for ln in r.stderr.splitlines() if ln.startswith("round ")]
+    assert [ln.split(":")[0] for ln in rounds] == ["round 1/2", "round 2/2"] and "data RMS" in rounds[0]
+    q = subprocess.run([*cmd, "--run-dir", str(tmp_path / "b"), "-q"], capture_output=True, text=True, env=env,
+                       stdin=subprocess.DEVNULL, timeout=300)
+    assert q.returncode == 0 and not [ln for ln in q.stderr.splitlines() if ln.startswith("round ")]
+
+
 def test_resume_with_more_rounds_continues_a_finished_run(demo_run, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # default run dirs: runs/<name>-<time>, found again by --resume
     assert main(["fit", str(DEMO), *QUICK, "output.dir=null", "fit.max_outer=2", "-q"]) == 0
