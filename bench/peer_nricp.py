@@ -5,7 +5,7 @@ Prints ONE JSON line ``{"bench": "peer_nricp", "machine": ..., "model": ..., "re
 "nricp_tuned": {...}, "notes": [...], ...}``.
 
     python bench/peer_nricp.py [--resolution 4] [--crop 25] [--max-points 0] [--max-outer 8] [--threads 1]
-                               [--model auto|fsaverage|shell]
+                               [--model auto|fsaverage|shell] [--face james|afm_template|mediapipe_face]
 
 The problem
     *Scan*: ``facemorph.data.james()``: a real textured face scan (6,393 vertices, mm) and its 68 landmarks,
@@ -269,8 +269,10 @@ class Problem:
 
 
 def make_problem(model: str = "auto", resolution: int = 4, crop: float = 25.0, max_points: int = 0,
-                 seed: int = 0) -> Problem:
-    """Load James and the model, register, crop the face region, tessellate the template."""
+                 seed: int = 0, face: str = "james") -> Problem:
+    """Load the face (James by default) and the model, register, crop the face region, tessellate the
+    template. ``face``: ``james`` (iBUG-68 landmarks, :data:`MODEL_TO_IBUG`) or a face of :mod:`facemorph.data`
+    whose landmarks already carry the model's canonical names (``afm_template``, ``mediapipe_face``)."""
     import torch
     import trimesh
 
@@ -279,8 +281,18 @@ def make_problem(model: str = "auto", resolution: int = 4, crop: float = 25.0, m
     from facemorph.projection import project_to_faces
     from facemorph.registration import RegistrationOptions, register
 
-    scan, lms = data.james()
-    case = load_case(model, lms)
+    if face == "james":
+        scan, lms = data.james()
+        case = load_case(model, lms)
+    else:
+        if model == "shell":
+            raise ValueError("--model shell derives its landmarks from James's iBUG ones: use it with --face james")
+        scan, lms = getattr(data, face)()
+        case = load_case("fsaverage", lms)
+        shared = [k for k in case.landmarks if k in lms]
+        case.landmarks = {k: case.landmarks[k] for k in shared}
+        case.mapping = {k: k for k in shared}
+        case.notes.append(f"face {face}: {len(shared)} landmarks shared with the model by name")
     host = case.host
     model_pos = landmark_positions(host, case.landmarks)
     scan_lms = scan_landmarks(case, lms)
@@ -478,6 +490,8 @@ def main(argv=None) -> None:
     ap.add_argument("--max-points", type=int, default=0, help="fit and measure at most this many points (0: all)")
     ap.add_argument("--max-outer", type=int, default=FM_OPTIONS["max_outer"], help="facemorph's ICP rounds")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    ap.add_argument("--face", default="james", choices=["james", "afm_template", "mediapipe_face"],
+                    help="the face to fit (facemorph.data; default james)")
     args = ap.parse_args(argv)
     import torch
     import trimesh
@@ -485,9 +499,9 @@ def main(argv=None) -> None:
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
-    prob = make_problem(args.model, args.resolution, args.crop, args.max_points)
+    prob = make_problem(args.model, args.resolution, args.crop, args.max_points, face=args.face)
     t_setup = time.perf_counter() - t0
-    out = {"bench": "peer_nricp",
+    out = {"bench": "peer_nricp", "face": args.face,
            "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                        "cpus": os.cpu_count(), "threads": args.threads, "torch": torch.__version__,
                        "trimesh": trimesh.__version__, "load_1min": os.getloadavg()[0]}}
