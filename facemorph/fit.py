@@ -873,6 +873,12 @@ def _terms(prob: _Problem, state: _Round, data=None) -> dict[str, Tensor]:
     return {k: v.expand(B) for k, v in out.items()}
 
 
+#: The line search's feasibility margin (:func:`facemorph.lbfgs.lbfgs`): from a state whose smallest J/J₀
+#: is above it no trial step may fold an element; at or below it one may cross (so the search does not stall
+#: against the boundary). A round that ends folded is redone with 0 (strict).
+FEASIBILITY_MARGIN = 0.05
+
+
 def _landmark_form(prob: _Problem, state: _Round) -> "ElementQuadratic | _LandmarkTerm | None":
     """The round's landmark term, relative to the data mean: ``Σ_k w_k ‖x(e_k, ξ_k) − t_k‖² / Σ w_data`` with
     ``w_k`` the data points near landmark k (:class:`Landmarks`) times its robust IRLS weight at the round's
@@ -1195,37 +1201,61 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
         if start_eval is None:
             start_eval = fun(prob.unknowns(state.u))
         f_first = start_eval[0]
-        x, info = lbfgs(fun, prob.unknowns(state.u), max_iter=1, history=opts.history_size, tol=opts.inner_tol,
-                        active=active, first_step=1.0, precondition=pre.apply, start=start_eval,
-                        max_step=prob.max_step)
-        # Where the Gauss–Newton step took the objective below half its start, the state moved far (the
-        # volume term's Hessian and the normals move with it): the factor is rebuilt where the step ended
-        # and L-BFGS goes on from there. Elsewhere, and where a factorization costs more than a second
-        # (large meshes: one factorization a round), the round's factor serves the whole round.
-        more = active & ~info.converged & (info.iterations > 0)
-        f_round = start_eval[0] if start_eval is not None else f_first
-        far = (info.f < 0.5 * f_round) & bool(refactor_ok)
-        if opts.max_inner > 1 and bool((more & ~far).any()):
-            near = more & ~far
-            x_b, info_b = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
-                                active=near, first_step=1.0, precondition=pre.apply, start=info.at_end(),
-                                max_step=prob.max_step)
-            x = torch.where(near[:, None], x_b, x)
-            info.evaluations += info_b.evaluations
-            info.iterations = info.iterations + info_b.iterations
-            info.converged = torch.where(near, info_b.converged, info.converged)
-        more = more & far
-        if opts.max_inner > 1 and bool(more.any()):
-            u1 = prob.params(x).detach()
-            p1 = _expand(prob, data, data.proj) if isinstance(data, _SurfaceData) else state.proj
-            pre.update(prob, u1, _data_blocks(prob, p1, state.w, data), more)
-            x2, info2 = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
-                              active=more, first_step=1.0, precondition=pre.apply, start=info.at_end(),
-                              max_step=prob.max_step)
-            x = torch.where(more[:, None], x2, x)
-            info.evaluations += info2.evaluations
-            info.iterations = info.iterations + info2.iterations
-            info.converged = torch.where(more, info2.converged, info.converged)
+
+        def solve(act: Tensor, margin: float):
+            """The round's solve for the subjects ``act``: the Gauss–Newton step, then L-BFGS; ``margin`` is
+            the line search's feasibility margin (:func:`~facemorph.lbfgs.lbfgs`)."""
+            x, info = lbfgs(fun, prob.unknowns(state.u), max_iter=1, history=opts.history_size, tol=opts.inner_tol,
+                            active=act, margin=margin, first_step=1.0, precondition=pre.apply, start=start_eval,
+                            max_step=prob.max_step)
+            # Where the Gauss–Newton step took the objective below half its start, the state moved far (the
+            # volume term's Hessian and the normals move with it): the factor is rebuilt where the step ended
+            # and L-BFGS goes on from there. Elsewhere, and where a factorization costs more than a second
+            # (large meshes: one factorization a round), the round's factor serves the whole round.
+            more = act & ~info.converged & (info.iterations > 0)
+            f_round = start_eval[0] if start_eval is not None else f_first
+            far = (info.f < 0.5 * f_round) & bool(refactor_ok)
+            if opts.max_inner > 1 and bool((more & ~far).any()):
+                near = more & ~far
+                x_b, info_b = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
+                                    active=near, margin=margin, first_step=1.0, precondition=pre.apply, start=info.at_end(),
+                                    max_step=prob.max_step)
+                x = torch.where(near[:, None], x_b, x)
+                info.evaluations += info_b.evaluations
+                info.iterations = info.iterations + info_b.iterations
+                info.converged = torch.where(near, info_b.converged, info.converged)
+            more = more & far
+            if opts.max_inner > 1 and bool(more.any()):
+                u1 = prob.params(x).detach()
+                p1 = _expand(prob, data, data.proj) if isinstance(data, _SurfaceData) else state.proj
+                pre.update(prob, u1, _data_blocks(prob, p1, state.w, data), more)
+                x2, info2 = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
+                                  active=more, margin=margin, first_step=1.0, precondition=pre.apply, start=info.at_end(),
+                                  max_step=prob.max_step)
+                x = torch.where(more[:, None], x2, x)
+                info.evaluations += info2.evaluations
+                info.iterations = info.iterations + info2.iterations
+                info.converged = torch.where(more, info2.converged, info.converged)
+            return x, info
+
+        x, info = solve(active, FEASIBILITY_MARGIN)
+        with torch.no_grad():
+            folded = torch.tensor([bool(active[b]) and len(prob.ref.with_params(prob.params(x)[b].detach())
+                                                             .inverted_elements(opts.check_samples).elements) > 0
+                                   for b in range(B)], device=active.device)
+        if bool(folded.any()):
+            # A round that folded an element (the line search may cross the fold boundary from within
+            # FEASIBILITY_MARGIN of it, so as not to stall there) is redone from its start with a strict
+            # boundary: slower near a fold, but no element turns inside out. Only if that folds too does
+            # the fit fail (below).
+            log.info("%d subject(s) folded an element in round %d: the round is redone with a strict "
+                     "feasibility boundary", int(folded.sum()), outer + 1)
+            pre.update(prob, state.u, _data_blocks(prob, state.proj, state.w, data), folded)
+            x_r, info_r = solve(folded, 0.0)
+            x = torch.where(folded[:, None], x_r, x)
+            info.evaluations += info_r.evaluations
+            info.iterations = torch.where(folded, info_r.iterations, info.iterations)
+            info.converged = torch.where(folded, info_r.converged, info.converged)
         with torch.no_grad():
             u_new = torch.where(active[:, None, None], prob.params(x), state.u).detach()
         prev, state = state, _measure(prob, u_new, state)

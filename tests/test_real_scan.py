@@ -93,3 +93,17 @@ def test_landmarks_that_do_not_correspond_are_refused_before_the_fit(tmp_path, c
     err = capsys.readouterr().err
     assert rc == 2 and "do not correspond" in err and "worst" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "run").exists()
+
+
+def test_a_sparse_scan_does_not_fold_the_face_model():
+    """A fifth of james's points (1,279): the first round's line search, allowed to cross the fold boundary
+    near it, folded 26 elements (exit 3). A round that folds is now redone with a strict boundary."""
+    from facemorph.fit import fit_surface
+    from facemorph.run import prepare
+    from facemorph.runconfig import load_config
+
+    cfg = load_config(CONFIG)
+    inp = prepare(cfg)
+    r = fit_surface(inp.host, inp.points[::5], cfg.fit, landmarks=inp.landmarks, threads=1)
+    assert r.metrics["min_jacobian"] > 0 and not len(r.mesh.inverted_elements().elements)
+    assert r.metrics["rms_final"] <= SKIN and r.metrics["landmarks"]["rms_after"] <= LANDMARKS
