@@ -873,6 +873,16 @@ def _terms(prob: _Problem, state: _Round, data=None) -> dict[str, Tensor]:
     return {k: v.expand(B) for k, v in out.items()}
 
 
+def _merge_solve(x, info, x2, info2, mask: Tensor, add: bool):
+    """``x2``/``info2`` (an L-BFGS run for the subjects ``mask``) taken into ``x``/``info``: their iterations
+    added to the earlier run's (``add``, a continuation) or instead of them (a redo); evaluations add up."""
+    x = torch.where(mask[:, None], x2, x)
+    info.evaluations += info2.evaluations
+    info.iterations = info.iterations + info2.iterations if add else torch.where(mask, info2.iterations, info.iterations)
+    info.converged = torch.where(mask, info2.converged, info.converged)
+    return x, info
+
+
 #: The line search's feasibility margin (:func:`facemorph.lbfgs.lbfgs`): from a state whose smallest J/J₀
 #: is above it no trial step may fold an element; at or below it one may cross (so the search does not stall
 #: against the boundary). A round that ends folded is redone with 0 (strict).
@@ -1215,27 +1225,21 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
             more = act & ~info.converged & (info.iterations > 0)
             f_round = start_eval[0] if start_eval is not None else f_first
             far = (info.f < 0.5 * f_round) & bool(refactor_ok)
+
+            def go_on(x, info, mask):  # the rest of the round's L-BFGS iterations for the subjects ``mask``
+                x2, info2 = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
+                                  active=mask, margin=margin, first_step=1.0, precondition=pre.apply,
+                                  start=info.at_end(), max_step=prob.max_step)
+                return _merge_solve(x, info, x2, info2, mask, add=True)
+
             if opts.max_inner > 1 and bool((more & ~far).any()):
-                near = more & ~far
-                x_b, info_b = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
-                                    active=near, margin=margin, first_step=1.0, precondition=pre.apply, start=info.at_end(),
-                                    max_step=prob.max_step)
-                x = torch.where(near[:, None], x_b, x)
-                info.evaluations += info_b.evaluations
-                info.iterations = info.iterations + info_b.iterations
-                info.converged = torch.where(near, info_b.converged, info.converged)
+                x, info = go_on(x, info, more & ~far)
             more = more & far
             if opts.max_inner > 1 and bool(more.any()):
                 u1 = prob.params(x).detach()
                 p1 = _expand(prob, data, data.proj) if isinstance(data, _SurfaceData) else state.proj
                 pre.update(prob, u1, _data_blocks(prob, p1, state.w, data), more)
-                x2, info2 = lbfgs(fun, x, max_iter=opts.max_inner - 1, history=opts.history_size, tol=opts.inner_tol,
-                                  active=more, margin=margin, first_step=1.0, precondition=pre.apply, start=info.at_end(),
-                                  max_step=prob.max_step)
-                x = torch.where(more[:, None], x2, x)
-                info.evaluations += info2.evaluations
-                info.iterations = info.iterations + info2.iterations
-                info.converged = torch.where(more, info2.converged, info.converged)
+                x, info = go_on(x, info, more)
             return x, info
 
         x, info = solve(active, FEASIBILITY_MARGIN)
@@ -1252,10 +1256,7 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
                      "feasibility boundary", int(folded.sum()), outer + 1)
             pre.update(prob, state.u, _data_blocks(prob, state.proj, state.w, data), folded)
             x_r, info_r = solve(folded, 0.0)
-            x = torch.where(folded[:, None], x_r, x)
-            info.evaluations += info_r.evaluations
-            info.iterations = torch.where(folded, info_r.iterations, info.iterations)
-            info.converged = torch.where(folded, info_r.converged, info.converged)
+            x, info = _merge_solve(x, info, x_r, info_r, folded, add=False)
         with torch.no_grad():
             u_new = torch.where(active[:, None, None], prob.params(x), state.u).detach()
         prev, state = state, _measure(prob, u_new, state)
