@@ -253,6 +253,24 @@ def _solve2(a: Tensor, b: Tensor, c: Tensor, g: Tensor, fix: Tensor) -> tuple[Te
     return s, pd
 
 
+
+def _newton_step(w: Tensor, D: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """One Newton step of ½‖x(w) − p‖² over a face from ``w`` ``(M, 2)``, with ``D`` the face's derivatives
+    there (``_eval_face(.., 2)``) and ``r = x(w) − p``: the full Hessian where it is positive definite (``pd``),
+    else Gauss–Newton (lightly damped); coordinates at a bound whose gradient pushes outward stay fixed.
+    Returns the step, the gradient at ``w`` and ``pd``; ``(w + step).clamp(0, 1)`` is the new point."""
+    xu, xv = D[:, 1, 0], D[:, 0, 1]
+    g = torch.stack([(r * xu).sum(-1), (r * xv).sum(-1)], -1)
+    ga, gb, gc = (xu * xu).sum(-1), (xu * xv).sum(-1), (xv * xv).sum(-1)
+    fix = ((w <= 0) & (g > 0)) | ((w >= 1) & (g < 0))
+    step, pd = _solve2(ga + (r * D[:, 2, 0]).sum(-1), gb + (r * D[:, 1, 1]).sum(-1), gc + (r * D[:, 0, 2]).sum(-1),
+                       g, fix)
+    if not bool(pd.all()):
+        lam = 1e-10 * (ga + gc) + torch.finfo(ga.dtype).tiny
+        s_gn, _ = _solve2(ga + lam, gb, gc + lam, g, fix)
+        step = torch.where(pd[:, None], step, s_gn)
+    return step, g, pd
+
 def _face_newton(Q: Tensor, p: Tensor, uv: Tensor, max_iter: int, tol: float) -> tuple[Tensor, Tensor]:
     """Minimise ½‖x(u, v) − p‖² over [0, 1]² per row: projected Newton with a Gauss–Newton fallback.
 
@@ -280,18 +298,8 @@ def _face_newton(Q: Tensor, p: Tensor, uv: Tensor, max_iter: int, tol: float) ->
         if idx.numel() == 0:
             break
         r = D[:, 0, 0] - pp
-        xu, xv = D[:, 1, 0], D[:, 0, 1]
         f0 = 0.5 * (r * r).sum(-1)
-        g = torch.stack([(r * xu).sum(-1), (r * xv).sum(-1)], -1)
-        ga, gb, gc = (xu * xu).sum(-1), (xu * xv).sum(-1), (xv * xv).sum(-1)
-        fix = ((w <= 0) & (g > 0)) | ((w >= 1) & (g < 0))
-        step, pd = _solve2(
-            ga + (r * D[:, 2, 0]).sum(-1), gb + (r * D[:, 1, 1]).sum(-1), gc + (r * D[:, 0, 2]).sum(-1), g, fix
-        )
-        if not bool(pd.all()):
-            lam = 1e-10 * (ga + gc) + torch.finfo(ga.dtype).tiny
-            s_gn, _ = _solve2(ga + lam, gb, gc + lam, g, fix)
-            step = torch.where(pd[:, None], step, s_gn)
+        step, g, pd = _newton_step(w, D, r)
         new = (w + step).clamp(0, 1)
         Dn = _eval_face(q, new, 2)
         rn = Dn[:, 0, 0] - pp
@@ -743,16 +751,7 @@ def _newton_lean(Q: Tensor, p: Tensor, uv: Tensor, iters: int, done_step: float 
     idx = torch.arange(M, device=uv.device)
     q, pp, w, Da, ra, fa = Q, p, uv, D, r, f0
     for it in range(iters):
-        xu, xv = Da[:, 1, 0], Da[:, 0, 1]
-        g = torch.stack([(ra * xu).sum(-1), (ra * xv).sum(-1)], -1)
-        ga, gb, gc = (xu * xu).sum(-1), (xu * xv).sum(-1), (xv * xv).sum(-1)
-        fix = ((w <= 0) & (g > 0)) | ((w >= 1) & (g < 0))
-        step, pd = _solve2(ga + (ra * Da[:, 2, 0]).sum(-1), gb + (ra * Da[:, 1, 1]).sum(-1),
-                           gc + (ra * Da[:, 0, 2]).sum(-1), g, fix)
-        if not bool(pd.all()):
-            lam = 1e-10 * (ga + gc) + torch.finfo(ga.dtype).tiny
-            s_gn, _ = _solve2(ga + lam, gb, gc + lam, g, fix)
-            step = torch.where(pd[:, None], step, s_gn)
+        step, _, _ = _newton_step(w, Da, ra)
         new = (w + step).clamp(0, 1)
         Dn = _eval_face(q, new, 2)
         rn = Dn[:, 0, 0] - pp
