@@ -1556,7 +1556,12 @@ def fsaverage_face_model(atlas: bool = True, **kw) -> FaceModel:
     lms = dict(head.fiducials)
     placed: set[str] = set()
     if atlas:
-        a = fsaverage_atlas_landmarks(kw.get("shape", (10, 8, 2)), kw.get("thickness", 12.0))
+        try:
+            a = fsaverage_atlas_landmarks(kw.get("shape", (10, 8, 2)), kw.get("thickness", 12.0))
+        except (FacemorphError, OSError) as exc:  # the mean face could not be fetched: proportions, said once
+            log.warning("fsaverage's landmarks from proportions (the mean face that places them is unavailable: "
+                        "%s)", exc)
+            a = {}
         placed = {k for k in a if k not in lms}
         lms.update({k: v for k, v in a.items() if k in placed})
     user = canonical_landmarks(kw.pop("landmarks", None) or {})

@@ -412,3 +412,21 @@ def test_swapped_left_right_landmarks():
     model = build_face_model(v, f, landmarks=lms, muscles=False)
     assert model.info["frame_from"] == "landmarks" and "stomion" in model.landmarks
     assert math.isclose(float(model.chart.frame[0] @ [0, 1, 0]), 1.0, abs_tol=0.02)
+
+
+def test_fsaverage_landmarks_fall_back_to_proportions_without_the_mean_face(monkeypatch, caplog):
+    """The atlas landmarks need menpo3d's mean face (fetched from PyPI); without it the model is built with
+    its landmarks from proportions, and says so once."""
+    from facemorph import data
+    from facemorph.errors import FacemorphError
+    from facemorph.template import fsaverage_face_model
+
+    def unavailable(*a, **k):
+        raise FacemorphError("pip download menpo3d failed (offline)")
+
+    monkeypatch.setattr(data, "fsaverage_atlas_landmarks", unavailable)
+    with caplog.at_level("WARNING", logger="facemorph.template"):
+        model = fsaverage_face_model(muscles=False)
+    src = model.info["landmark_sources"]
+    assert src["cheilion_left"] == "estimated" and "atlas" not in src.values()
+    assert any("proportions" in r.getMessage() for r in caplog.records)
