@@ -951,14 +951,12 @@ def _error_record(exc: BaseException, tb: str | None = None) -> dict:
     }
 
 
-def _stopper(lock_file: str | None, token: str, parent: int | None = None) -> Callable[[dict], None]:
+def _stopper(lock_file: str | None, token: str) -> Callable[[dict], None]:
     """A run callback (called after every round) that stops the run (KeyboardInterrupt) once the batch that
     started it is over: its lock file is gone or holds another batch's token (a stopped batch releases it, a
-    later one replaces it), or, for a local worker, the batch process died (the worker was orphaned)."""
+    later one replaces it). A local worker whose batch process died ends at once (:func:`_watch_parent`)."""
 
     def check(_rec: dict) -> None:
-        if parent is not None and os.getppid() != parent:
-            raise KeyboardInterrupt("the batch process is gone")
         if not lock_file:
             return
         try:
@@ -1014,7 +1012,7 @@ def _run_group(task: dict) -> list[dict]:
     if len(subjects) == 1 and not task.get("batched"):
         s = subjects[0]
         t0, started = time.perf_counter(), _now()
-        stop = _with_lines(_stopper(task.get("lock_file"), task["token"], task.get("parent_pid")),
+        stop = _with_lines(_stopper(task.get("lock_file"), task["token"]),
                            s["id"] if task.get("lines") else None)
         try:
             try:
@@ -1034,7 +1032,7 @@ def _run_group(task: dict) -> list[dict]:
     from .runconfig import with_overrides
 
     t0, started = time.perf_counter(), _now()
-    stop = _stopper(task.get("lock_file"), task["token"], task.get("parent_pid"))
+    stop = _stopper(task.get("lock_file"), task["token"])
     try:
         configs = [with_overrides(task["config"], s["overrides"]) for s in subjects]
         dirs = [Path(s["run_dir"]) for s in subjects]
@@ -1430,7 +1428,7 @@ def _execute(plan: Plan, progress: bool, lock: DirLock) -> BatchResult:
                         task = {
                             "config": plan.run_config, "threads": bc.threads, "token": lock.token,
                             "lock_file": str(lock.path), "batched": B > 1,
-                            "parent_pid": os.getpid() if bc.executor == "local" else None, "lines": lines,
+                            "lines": lines,
                             "subjects": [{"id": it.subject.id, "overrides": it.overrides, "run_dir": str(it.run_dir),
                                           "resume": it.action == "resume"} for it in ready],
                         }
