@@ -1242,11 +1242,15 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
                 x, info = go_on(x, info, more)
             return x, info
 
+        def inversions(x, mask) -> dict:  # subject -> its inverted-element report, for the subjects ``mask``
+            with torch.no_grad():
+                u = prob.params(x).detach()
+                return {b: prob.ref.with_params(u[b]).inverted_elements(opts.check_samples)
+                        for b in range(B) if bool(mask[b])}
+
         x, info = solve(active, FEASIBILITY_MARGIN)
-        with torch.no_grad():
-            folded = torch.tensor([bool(active[b]) and len(prob.ref.with_params(prob.params(x)[b].detach())
-                                                             .inverted_elements(opts.check_samples).elements) > 0
-                                   for b in range(B)], device=active.device)
+        reports = inversions(x, active)
+        folded = torch.tensor([b in reports and len(reports[b].elements) > 0 for b in range(B)], device=active.device)
         if bool(folded.any()):
             # A round that folded an element (the line search may cross the fold boundary from within
             # FEASIBILITY_MARGIN of it, so as not to stall there) is redone from its start with a strict
@@ -1257,6 +1261,7 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
             pre.update(prob, state.u, _data_blocks(prob, state.proj, state.w, data), folded)
             x_r, info_r = solve(folded, 0.0)
             x, info = _merge_solve(x, info, x_r, info_r, folded, add=False)
+            reports.update(inversions(x, folded))
         with torch.no_grad():
             u_new = torch.where(active[:, None, None], prob.params(x), state.u).detach()
         prev, state = state, _measure(prob, u_new, state)
@@ -1283,7 +1288,7 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
                 err = FitError(f"{who(b)}fit diverged at outer iteration {outer + 1}: objective {total:.4g} > "
                                f"{opts.divergence_factor:g} × initial {f_initial[b]:.4g}", history[b])
             else:
-                rep = cur.inverted_elements(opts.check_samples)
+                rep = reports[b]  # of the parameters the round ended at (checked above, after any redo)
                 if len(rep.elements):
                     err = FitError(
                         f"{who(b)}fit inverted {len(rep.elements)} element(s) at outer iteration {outer + 1}: "
