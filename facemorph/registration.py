@@ -805,8 +805,7 @@ def register(
         return r, float(np.sqrt(np.mean(r[inl] ** 2)))
 
     r_lm, rms_lm = lm_stats(T_lm)
-    kept_dst = np.asarray(dst)[np.asarray(inl, dtype=bool)]
-    size = float(np.sqrt(np.mean(np.sum((kept_dst - kept_dst.mean(0)) ** 2, axis=1)))) if len(kept_dst) else 0.0
+    size = float(np.sqrt(np.mean(np.sum((kept - kept.mean(0)) ** 2, axis=1)))) if len(kept) else 0.0
     if o.max_rms_ratio > 0 and size > 0 and rms_lm > o.max_rms_ratio * size:
         worst = sorted(((float(v), k) for k, v, i in zip(names, r_lm, inl) if i), reverse=True)[:4]
         raise LandmarkError(

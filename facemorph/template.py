@@ -1182,7 +1182,7 @@ def _profile_notches(theta: float, e: np.ndarray, r: np.ndarray, frame: np.ndarr
             return None
         a, b = np.array([f[ja], u[ja]]), np.array([f[jb], u[jb]])
         t = (b - a) / max(np.linalg.norm(b - a), 1e-9)
-        nrm = np.array([t[1], -t[0]]) if t[1] < 0 else np.array([-t[1], t[0]])  # the chord's forward normal
+        nrm = np.array([t[1], -t[0]])  # the chord's normal, made to point forward
         if nrm[0] < 0:
             nrm = -nrm
         idx = np.arange(lo + 1, hi)
