@@ -461,7 +461,6 @@ class _Problem:
     quad_blocks: Tensor | None = None  # the quadratic terms' Hessian as coupled blocks (B or 1, E, 3L, 3L)
     selected: Tensor | None = None  # (B, N) the points in use and their weights (_select), set by fit_surfaces
     lm: tuple | None = None  # landmarks (elements (B, K), xi (B, K, 3), targets (B, K, 3), data counts (B, K))
-    normal_dir: int = 2  # the ξ direction normal to the fitted faces (the most common one)
     edge_counts: tuple | None = None  # kept / excluded points beyond the free edge (B,) each
     value_rows: Tensor | None = None  # positions among the free rows of the nodes' positions (label 0)
     node_rows: Tensor | None = None  # the parameter rows of the nodes' positions (label 0)
@@ -897,57 +896,51 @@ def _landmark_form(prob: _Problem, state: _Round) -> "ElementQuadratic | _Landma
         return None
     el, xi, t, count = prob.lm
     with torch.no_grad():
-        D = prob.ref.evaluate(el, xi, [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)], params=state.u)  # (B, K, 4, 3)
-        x = D[..., 0, :]
-        # The residual's part along the skin only: the dense skin data decide where the surface is along its
-        # normal; a landmark says where an anatomical point lies on it (its normal error would bend the skin).
-        a, b_ = [i for i in range(3) if i != prob.normal_dir]
-        n = torch.linalg.cross(D[..., 1 + a, :], D[..., 1 + b_, :], dim=-1)
-        n = n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(n.dtype).tiny)
-        G = torch.eye(3, dtype=n.dtype, device=n.device) - n[..., :, None] * n[..., None, :]
-        r = ((G @ (x - t)[..., None])[..., 0]).norm(dim=-1)
+        # The whole residual: a scan landmark lies on the scan, so where the skin fits the scan its normal part
+        # is the fit's own error there; counting only the part along the skin (as this term first did) left
+        # the landmarks 1-2 mm off the scan's where the skin data are sparse or the scan creased, the nasion
+        # of the 468-vertex MediaPipe face 5 mm (docs/landmarks.md).
+        r = (prob.ref.evaluate(el, xi, params=state.u) - t).norm(dim=-1)
         w = count * robust_weights(r, prob.opts.landmark_loss, prob.opts.landmark_scale)
     state.lm_weights = w
     wn = w / state.w.sum(-1).clamp_min(1e-300)[:, None]
     if prob.opts.data == "surface":
-        return _LandmarkTerm(el, xi, t, G, wn, n)
-    q = quadratic_from_points(prob.ref, el, xi, t, w, metric=G, dofs=prob.live)
+        return _LandmarkTerm(el, xi, t, wn)
+    q = quadratic_from_points(prob.ref, el, xi, t, w, dofs=prob.live)
     form = _per_subject_mean(q, state.w.sum(-1))
-    form.direct = (el, xi, t, G, wn)
+    form.direct = (el, xi, t, wn)
     return form
 
 
 @dataclass
 class _LandmarkTerm:
-    """The landmark term of a point-to-surface fit: ``Σ_k w_k rₖᵀ G_k rₖ`` with ``rₖ = x(e_k, ξ_k) − t_k``,
+    """The landmark term of a point-to-surface fit: ``Σ_k w_k ‖rₖ‖²`` with ``rₖ = x(e_k, ξ_k) − t_k``,
     evaluated at its K material points; its Gauss–Newton blocks are the K landmarks' own (added into the
     data blocks of their elements), not a form over every element."""
 
     el: Tensor  # (B, K)
     xi: Tensor  # (B, K, 3)
     t: Tensor  # (B, K, 3)
-    G: Tensor  # (B, K, 3, 3): I − n nᵀ
     w: Tensor  # (B, K), relative to the data's total weight
-    n: Tensor  # (B, K, 3): the skin normals at the landmarks (G's null direction)
 
     @property
     def direct(self):
-        return self.el, self.xi, self.t, self.G, self.w
+        return self.el, self.xi, self.t, self.w
 
     def __call__(self, ref: HermiteMesh, u: Tensor) -> Tensor:
         r = (ref.evaluate(self.el, self.xi, params=u) if u.shape[0] > 1 else
              ref.evaluate(self.el[0], self.xi[0], params=u[0])[None]) - self.t
-        return (self.w * (r * (self.G @ r[..., None])[..., 0]).sum(-1)).sum(-1)
+        return (self.w * (r * r).sum(-1)).sum(-1)
 
     def add_hessian(self, prob: _Problem, H: Tensor) -> Tensor:
-        """``H`` ``(B, E, 3L, 3L)`` plus the term's Gauss–Newton Hessian (2 Σ w Bᵀ G B) in its elements."""
+        """``H`` ``(B, E, 3L, 3L)`` plus the term's Hessian (2 Σ w Bᵀ B per coordinate) in its elements."""
         from .objective import _basis
 
         B_, K = self.el.shape
         Bs = _basis(prob.ref, self.xi.reshape(-1, 3), [(0, 0, 0)], prob.live)[:, 0].to(H)  # (B·K, L)
         L = Bs.shape[-1]
-        # G = I − n nᵀ in the coupled rows (l, c): (B ⊗ I)ᵀ G (B ⊗ I) = (Bᵀ B) ⊗ G
-        Gk = self.G.reshape(-1, 3, 3).to(H) * (2 * self.w.reshape(-1, 1, 1).to(H))
+        # in the coupled rows (l, c): (B ⊗ I)ᵀ (B ⊗ I) = (Bᵀ B) ⊗ I
+        Gk = torch.eye(3, dtype=H.dtype, device=H.device) * (2 * self.w.reshape(-1, 1, 1).to(H))
         outer = Bs[:, :, None] * Bs[:, None, :]  # (B·K, L, L)
         blocks = (outer[:, :, None, :, None] * Gk[:, None, :, None, :]).reshape(-1, 3 * L, 3 * L)
         flat = H.reshape(B_ * H.shape[1], 3 * L, 3 * L)
@@ -957,10 +950,10 @@ class _LandmarkTerm:
 
 def _landmark_value(prob: _Problem, lm: ElementQuadratic, u: Tensor) -> Tensor:
     """The landmark term at ``u`` ``(B,)`` from its points (see :func:`_landmark_form`)."""
-    el, xi, t, G, w = lm.direct
+    el, xi, t, w = lm.direct
     x = prob.ref.evaluate(el, xi, params=u) if u.shape[0] > 1 else prob.ref.evaluate(el[0], xi[0], params=u[0])[None]
     r = x - t
-    return (w * (r * (G @ r[..., None])[..., 0]).sum(-1)).sum(-1)
+    return (w * (r * r).sum(-1)).sum(-1)
 
 
 def _data_term(prob: _Problem, state: _Round):
@@ -1170,7 +1163,6 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
     prob.edge_counts = (kept, excl)
     landmarks = None if landmarks is None else list(landmarks)
     prob.lm = _landmark_tensors(prob, landmarks, p_ref)
-    prob.normal_dir = int(np.bincount((prob.faces[:, 1] - 1) // 2, minlength=3).argmax())
     first = _Round(u0.expand(B, *u0.shape), p_ref, _weights(p_ref, opts, prob.selected), [])
     first.metrics = [projection_metrics(p_ref.distance[b], first.w[b]) for b in range(B)]
     state = _measure(prob, u_start, first) if started else first

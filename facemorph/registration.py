@@ -681,6 +681,14 @@ class RegistrationOptions:
             on the fsaverage model: james and two face templates 0.1–0.15 (~5 mm over a ~40 mm spread);
             james's landmarks named in their file's order instead of iBUG-68's 0.82 (that fit inverted
             elements).
+        surface_tolerance: a scan landmark is a point of the skin: one farther than this (mm) from the scan's
+            surface (its triangles, or the local plane of a point cloud) is left out of the registration and
+            the fit as misplaced, and reported with its distance. ``None`` turns the test off. Landmarks
+            picked on james.obj lie within 0.14 mm of it (the face templates' are vertices: 0); a landmark
+            moved 15 mm in a random direction leaves a face's surface by more than 2 mm three times in four
+            (one moved along the skin is caught by no distance: :mod:`facemorph.fit`'s robust loss is what
+            remains). When more than half of them are off, the landmarks are not this scan's (another frame
+            or units) and the registration is refused.
         icp: refine by ICP when a model surface is given.
         icp_max_distance, icp_kernel, icp_kernel_k, icp_max_iterations: see :func:`icp`.
         icp_region: model landmark names whose neighbourhoods (``icp_region_radius``) form the rigid region
@@ -698,6 +706,7 @@ class RegistrationOptions:
     spread_tol: float = 0.15
     strict_names: bool = True
     max_rms_ratio: float = 0.35
+    surface_tolerance: float | None = 2.0
     icp: bool = True
     icp_max_distance: float = 5.0
     icp_kernel: str = "tukey"
@@ -718,6 +727,7 @@ class RegistrationOptions:
 
         finite("threshold", self.threshold, True, optional=True)
         finite("icp_kernel_k", self.icp_kernel_k, True, optional=True)
+        finite("surface_tolerance", self.surface_tolerance, True, optional=True)
         for name in ("min_threshold", "collinear_tol", "max_rms_ratio"):
             finite(name, getattr(self, name), False)
         for name in ("icp_max_distance", "icp_region_radius"):
@@ -772,20 +782,23 @@ def register(
     o = options
     names, src, dst = match_landmarks(scan_landmarks, model_landmarks, mapping, strict=o.strict_names)
     w = None if weights is None else np.array([float(weights.get(k, 1.0)) for k in names])
+    on, off = _on_scan(scan, names, src, o.surface_tolerance)
+    sub = [k for k, i in zip(names, on) if i]
     if o.robust:
-        fit = robust_umeyama(
-            src, dst, w, o.scale, o.threshold, o.min_threshold, o.max_hypotheses, o.seed, o.collinear_tol, names
-        )
-        s, R, t, inl = fit.scale, fit.rotation, fit.translation, fit.inliers.cpu().numpy()
+        fit = robust_umeyama(src[on], dst[on], None if w is None else w[on], o.scale, o.threshold, o.min_threshold,
+                             o.max_hypotheses, o.seed, o.collinear_tol, sub)
+        s, R, t = fit.scale, fit.rotation, fit.translation
+        inl = on.copy()
+        inl[on] = fit.inliers.cpu().numpy()
         thr = None if not math.isfinite(fit.threshold) else fit.threshold
         sigma = fit.sigma
     else:
-        s, R, t = umeyama(src, dst, w, o.scale, o.collinear_tol, names)
-        inl, thr, sigma = np.ones(len(names), dtype=bool), None, float("nan")
+        s, R, t = umeyama(src[on], dst[on], None if w is None else w[on], o.scale, o.collinear_tol, sub)
+        inl, thr, sigma = on.copy(), None, float("nan")
     T_lm = Transform.from_similarity(s, R, t)
     rejected = tuple(k for k, i in zip(names, inl) if not i)
-    if rejected:
-        log.info("rejected landmarks (beyond %.3g mm): %s", thr, ", ".join(rejected))
+    if len(rejected) > len(off):
+        log.info("rejected landmarks (beyond %.3g mm): %s", thr, ", ".join(k for k in rejected if k not in off))
     kept = np.asarray(dst)[np.asarray(inl, dtype=bool)]
     sv = np.linalg.svd(kept - kept.mean(0), compute_uv=False) if len(kept) >= 2 else np.zeros(3)
     spread = float(sv[1] / sv[0]) if len(sv) > 1 and sv[0] > 0 else 0.0
@@ -878,5 +891,30 @@ def register(
         threshold=thr,
         icp_fitness=fitness,
         icp_rmse=rmse,
-        stages={**stages, "spread": spread, "icp_forced": force_icp},
+        stages={**stages, "spread": spread, "icp_forced": force_icp, "off_surface": off},
     )
+
+
+def _on_scan(scan, names: Sequence[str], src: np.ndarray, tol: float | None) -> tuple[np.ndarray, dict]:
+    """Which scan landmarks ``src`` lie within ``tol`` mm of the scan's surface (all when there is no scan or
+    no tolerance), and the distances of those that do not (see ``RegistrationOptions.surface_tolerance``)."""
+    on = np.ones(len(names), dtype=bool)
+    if tol is None or scan is None:
+        return on, {}
+    from .io.scans import Scan
+    from .scan import surface_distance
+
+    sc = scan if isinstance(scan, Scan) else Scan(_points_of(scan))
+    if sc.n_points < 3:
+        return on, {}
+    d = surface_distance(src, sc)
+    on = d <= tol
+    off = {k: float(v) for k, v, i in zip(names, d, on) if not i}
+    listed = ", ".join(f"{k} {v:.3g} mm" for k, v in sorted(off.items(), key=lambda kv: -kv[1]))
+    if 2 * len(off) > len(names):
+        raise LandmarkError(
+            f"{len(off)} of {len(names)} scan landmarks lie more than surface_tolerance {tol:g} mm from the scan's "
+            f"surface ({listed[:300]}): are they this scan's, in its frame and units?", list(off))
+    if off:
+        log.warning("scan landmarks off the scan's surface (more than %g mm), left out: %s", tol, listed)
+    return on, off

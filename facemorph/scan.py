@@ -46,6 +46,7 @@ __all__ = [
     "orient_normals",
     "estimate_normals",
     "vertex_normals",
+    "surface_distance",
 ]
 
 log = logging.getLogger(__name__)
@@ -167,6 +168,32 @@ def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
         np.add.at(vn, f[:, k], fn)
     n = np.linalg.norm(vn, axis=1, keepdims=True)
     return vn / np.where(n > 0, n, 1.0)
+
+
+def surface_distance(query: np.ndarray, scan: Scan, k: int = 8) -> np.ndarray:
+    """Distance (mm) ``(M,)`` of each of the points ``query`` ``(M, 3)`` from the scan's surface: to the
+    closest point of its triangles for a mesh; for a point cloud, to its nearest point or to the plane through
+    its ``k`` nearest points (least squares), whichever is nearer (a cloud's spacing would otherwise count as
+    distance)."""
+    q = np.asarray(query, dtype=np.float64).reshape(-1, 3)
+    if not len(q):
+        return np.zeros(0)
+    if scan.is_mesh:
+        import trimesh
+
+        tm = trimesh.Trimesh(scan.points, scan.faces, process=False)
+        return np.asarray(trimesh.proximity.closest_point(tm, q)[1], dtype=np.float64)
+    from scipy.spatial import cKDTree
+
+    k = max(1, min(int(k), scan.n_points))
+    dist, idx = cKDTree(scan.points).query(q, k=k)
+    nearest = np.asarray(dist, dtype=np.float64).reshape(len(q), k)[:, 0]
+    if k < 3:
+        return nearest
+    nb = scan.points[np.asarray(idx).reshape(len(q), k)]  # (M, k, 3)
+    c = nb.mean(axis=1)
+    _, _, vt = np.linalg.svd(nb - c[:, None], full_matrices=False)
+    return np.minimum(nearest, np.abs(np.einsum("mj,mj->m", q - c, vt[:, -1])))
 
 
 def orient_normals(points: np.ndarray, normals: np.ndarray, mode: str = "centroid", viewpoint=None) -> np.ndarray:

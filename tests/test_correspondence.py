@@ -214,5 +214,7 @@ def test_landmarks_that_cannot_fix_a_similarity_are_refused_or_refined_by_icp():
     mesh = shell_mesh((6, 4, 1))
     case = make_case("sag", mesh, n_points=3000, seed=2)
     pts = case.points.numpy()
-    T = register(pts, scan, model, model=mesh, options=RegistrationOptions(scale=False, icp=False, surface_group="skin"))
+    # (these made-up eye corners are not on the sagged shell's points: the surface test is off here)
+    T = register(pts, scan, model, model=mesh, options=RegistrationOptions(scale=False, icp=False, surface_group="skin",
+                                                                          surface_tolerance=None))
     assert T.stages["icp_forced"] and T.icp_fitness is not None

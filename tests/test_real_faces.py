@@ -128,10 +128,6 @@ def test_the_face_model_fits_the_face(name, tmp_path):
 
 @pytest.mark.network
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="measured: the registration's least-median-of-squares rejection keeps a "
-                   "cheilion moved 15 mm on both templates (their correct landmarks are 1-8 mm off fsaverage's after "
-                   "the similarity, so 2.5 sigma lies above the moved one's residual; a fixed registration.threshold "
-                   "of 10 mm rejected it on afm_template but not on mediapipe_face, where it rejected menton instead)")
 @pytest.mark.parametrize("name", sorted(FACES))
 def test_a_landmark_moved_15_mm_is_rejected_and_the_others_still_land(name, tmp_path, monkeypatch):
     m, t = _fit(name, tmp_path, monkeypatch, move="cheilion_left")

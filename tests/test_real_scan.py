@@ -58,10 +58,6 @@ def test_the_registered_scan_is_written_for_zinc_and_paraview(real_run):
     assert (d / "subject" / "host.exf").is_file() and list((d / "subject" / "muscles").glob("*.exf"))
 
 
-@pytest.mark.xfail(strict=False, reason="measured (docs/validation.md): after the similarity the correct landmarks "
-                   "are 2-8.5 mm from the fsaverage model's (its nose has no tip, its landmarks are placed from a mean "
-                   "face), the moved one 14.7 mm; least median of squares over 10 landmarks puts its threshold at "
-                   "23 mm, and no threshold separates the two on all three faces with margin")
 def test_a_scan_landmark_moved_15_mm_is_turned_down_and_the_others_land(real_run, tmp_path):
     from facemorph import data
     from facemorph.io.landmarks import write_landmarks
