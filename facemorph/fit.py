@@ -62,10 +62,6 @@ GN_ORDER = 5
 REFACTOR_FLOPS = 5e10
 
 #: Why a fit stopped (``metrics["stop_reason"]``).
-#: A round reuses the previous round's Gauss–Newton factor while no node has moved more than this fraction
-#: of the length scale ℓ since it was built: the normals and the volume term's Jacobian rows then differ by
-#: about that fraction, and L-BFGS absorbs the difference.
-REUSE_MOVE = 0.05
 STOP_REASONS = {
     "decrease": "the predicted remaining decrease fell below decrease_tol",
     "rms_change": "the data RMS changed by less than tol in a round",
@@ -120,9 +116,12 @@ class FitOptions:
     max_outer: int = 10  # ICP rounds at most
     max_inner: int = 20  # L-BFGS iterations per ICP round
     tol: float = 5e-3  # stop when the data RMS changes by less than this fraction in a round
-    decrease_tol: float = 1e-5  # stop when the predicted remaining decrease is below this × F after a round
+    # stop when the predicted remaining decrease is below this × F after a round: 0.1 % of F is a data RMS
+    # change of at most ~0.05 %, ten times under tol (measured on the shells, the box and three real faces)
+    decrease_tol: float = 1e-3
     noise: float | None = None  # mm: the scan's noise, if known; a data RMS at or below it stops the fit
-    inner_tol: float = 3e-6  # stop an inner solve when its predicted remaining decrease is below this × F
+    inner_tol: float = 1e-4  # stop an inner solve when its predicted remaining decrease is below this × F
+    # (ten times tighter than decrease_tol: a round solves no closer than the fit's own stopping test needs)
     cutoff: float | None = None  # mm: points farther than this from the surface are ignored
     normal_angle: float | None = 60.0  # degrees: max angle between data normal and surface normal
     robust: str = "none"  # none | huber | cauchy | tukey (IRLS in the outer loop)
@@ -760,7 +759,6 @@ class _Preconditioners:
     def __init__(self, prob: _Problem, u: Tensor, data_blocks: Tensor, active: Tensor) -> None:
         self.parts: list = [None] * prob.B
         self.count = [0] * prob.B  # factorizations per subject
-        self.u = u.detach().clone()  # where each subject's factor was built
         self.kind = ""
         self.update(prob, u, data_blocks, active)
 
@@ -777,17 +775,9 @@ class _Preconditioners:
                 blocks += _volume_gauss_newton(prob.ref, u[b], prob.k_local, prob.k_global, prob.live,
                                                reference=prob.gn_reference, dtype=dt)
             self.parts[b] = factor(prob.opts.preconditioner, prob.pattern, prob.pattern.values(blocks))
-            self.u[b] = u[b].detach()
             self.count[b] += 1
         kinds = {type(p).__name__ for p in self.parts if p is not None}
         self.kind = ",".join(sorted(kinds))
-
-    def stale(self, prob: _Problem, u: Tensor, active: Tensor) -> Tensor:
-        """``(B,)``: the active subjects whose nodes moved more than :data:`REUSE_MOVE` · ℓ since their
-        factor was built (or that have none)."""
-        move = (u - self.u)[:, prob.node_rows].norm(dim=-1).amax(-1)
-        none = torch.tensor([p is None for p in self.parts], device=u.device)
-        return active & (none | (move > REUSE_MOVE * prob.length))
 
     def apply(self, q: Tensor) -> Tensor:
         out = q.clone()
@@ -809,8 +799,8 @@ class _Round:
 
 
 def _measure(prob: _Problem, u: Tensor, previous: _Round | None = None) -> _Round:
-    """Project the data onto the fitting faces exactly, weigh them, summarise (``previous``: the round
-    before, whose projection seeds the Newton solves: same result, fewer steps)."""
+    """Project the data onto the fitting faces exactly, weigh them, summarise (``previous``: the round whose
+    projection seeds the Newton solves; the rounds pass the reference's, as a fit resumed from ``u`` does)."""
     from .projection import project_to_faces
 
     with torch.no_grad():
@@ -1194,10 +1184,12 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
         counts0 = [0] * B if pre is None else list(pre.count)
         if pre is None:
             pre = _Preconditioners(prob, state.u, _data_blocks(prob, state.proj, state.w, data), active)
-        else:  # refactored where the mesh moved since (REUSE_MOVE)
-            stale = pre.stale(prob, state.u, active)
-            if bool(stale.any()):
-                pre.update(prob, state.u, _data_blocks(prob, state.proj, state.w, data), stale)
+        else:
+            # Refactored at every round's start, from the round's state alone, and that state's projection is
+            # seeded from the reference's (below), so a round resumed from its checkpoint starts exactly as the
+            # uninterrupted one did. (Reusing the previous round's factor where the mesh barely moved saved a
+            # factorization at times, but a resumed fit does not have it: its rounds ended 1e-5 mm apart.)
+            pre.update(prob, state.u, _data_blocks(prob, state.proj, state.w, data), active)
         kinds.add(pre.kind)
         fun = _objective_fn(prob, data)
         if start_eval is None:
@@ -1256,7 +1248,7 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
             reports.update(inversions(x, folded))
         with torch.no_grad():
             u_new = torch.where(active[:, None, None], prob.params(x), state.u).detach()
-        prev, state = state, _measure(prob, u_new, state)
+        prev, state = state, _measure(prob, u_new, first)  # seeded from the reference: as a resumed fit is
         # The next round's data term, and the predicted remaining decrease ½ gᵀ P g at the round's end with its
         # projections and weights and this round's factor: what another round would still gain.
         data = _data_term(prob, state)

@@ -359,9 +359,10 @@ def test_yaml_manifest_missing_scan_is_a_subject_failure_and_none_done_exits_5(t
 
 
 def test_sigterm_mid_batch_marks_it_interrupted_and_a_rerun_resumes_it(tmp_path):
-    # s02 has many rounds (and tol 0, so it does not stop early): SIGTERM arrives after its first checkpoint.
+    # s02 has many rounds (and tolerances 0, so it does not stop early): SIGTERM arrives after its first checkpoint.
     cfg = make_workspace(tmp_path / "ws", n=3, bad=(), columns={"fit.max_outer": {"s02": "8"}, "fit.tol": {"s02": "0"},
-                                                                "fit.decrease_tol": {"s02": "0"}},
+                                                                "fit.decrease_tol": {"s02": "0"},
+                                                                "fit.inner_tol": {"s02": "0"}},
                          batch={"workers": 1})
     out = tmp_path / "ws" / "out"
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -432,7 +433,8 @@ def _alive(pid: int) -> bool:
 def test_kill_9_of_a_batch_leaves_no_live_worker_within_5_s(tmp_path):
     cfg = make_workspace(tmp_path / "ws", n=2, bad=(), columns={"fit.max_outer": {"s01": "30", "s02": "30"},
                                                                 "fit.tol": {"s01": "0", "s02": "0"},
-                                                                "fit.decrease_tol": {"s01": "0", "s02": "0"}},
+                                                                "fit.decrease_tol": {"s01": "0", "s02": "0"},
+                                                                "fit.inner_tol": {"s01": "0", "s02": "0"}},
                          batch={"workers": 2})
     out = tmp_path / "ws" / "out"
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -502,9 +504,9 @@ def test_a_larger_max_outer_resumes_each_subject_from_its_checkpoint(first, tmp_
     so), and ends where a batch asked for the larger budget from the start does."""
     cfg = make_workspace(tmp_path / "ws", n=3, bad=())
     out = tmp_path / "ws" / "out"
-    assert batch(cfg, f"output={out}", "run.fit.tol=0", "run.fit.decrease_tol=0", "workers=1", "-q") == 0
+    assert batch(cfg, f"output={out}", "run.fit.tol=0", "run.fit.decrease_tol=0", "run.fit.inner_tol=0", "workers=1", "-q") == 0
     capsys.readouterr()
-    assert batch(cfg, f"output={out}", "run.fit.max_outer=3", "run.fit.tol=0", "run.fit.decrease_tol=0",
+    assert batch(cfg, f"output={out}", "run.fit.max_outer=3", "run.fit.tol=0", "run.fit.decrease_tol=0", "run.fit.inner_tol=0",
                  "--dry-run") == 0
     plan = capsys.readouterr().out
     lines = {ln.split()[1]: ln for ln in plan.splitlines() if ln.startswith("  ")}
@@ -512,7 +514,7 @@ def test_a_larger_max_outer_resumes_each_subject_from_its_checkpoint(first, tmp_
         assert lines[sid].split()[0] == "resume" and "fit.max_outer 2 -> 3" in lines[sid], lines[sid]
         assert "resuming its checkpoint (round 2)" in lines[sid]
     capsys.readouterr()
-    assert batch(cfg, f"output={out}", "run.fit.max_outer=3", "run.fit.tol=0", "run.fit.decrease_tol=0",
+    assert batch(cfg, f"output={out}", "run.fit.max_outer=3", "run.fit.tol=0", "run.fit.decrease_tol=0", "run.fit.inner_tol=0",
                  "workers=1") == 0
     table = [ln.split() for ln in capsys.readouterr().out.splitlines()]  # the end table, a row a subject
     assert ["subject", "status", "rounds"] == table[1][:3]
@@ -528,7 +530,7 @@ def test_a_larger_max_outer_resumes_each_subject_from_its_checkpoint(first, tmp_
     from facemorph.io.exformat import read_ex
 
     out3 = tmp_path / "ws" / "out3"
-    assert batch(cfg, f"output={out3}", "run.fit.max_outer=3", "run.fit.tol=0", "run.fit.decrease_tol=0",
+    assert batch(cfg, f"output={out3}", "run.fit.max_outer=3", "run.fit.tol=0", "run.fit.decrease_tol=0", "run.fit.inner_tol=0",
                  "workers=1", "-q") == 0
     for sid in ("s01", "s02", "s03"):
         a, b = (read_ex(o / "subjects" / sid / "host.exf") for o in (out, out3))

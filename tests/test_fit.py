@@ -209,7 +209,9 @@ def test_batched_fit_isolates_a_failing_subject(small_subjects):
     from facemorph.fit import fit_surfaces
 
     mesh, cases = small_subjects
-    opts = FitOptions(volume_local=0.0, attachment_weight=1e4, max_outer=3, max_inner=40)
+    # solved tightly (the defaults stop each round at 1e-4 of F): the comparison below is of two solves
+    opts = FitOptions(volume_local=0.0, attachment_weight=1e4, max_outer=3, max_inner=40, inner_tol=3e-6,
+                      decrease_tol=1e-5)
     ae, axi, at = cases[1].attachments
     outward = (ae, axi, at + 40.0 * at / at.norm(dim=-1, keepdim=True))  # deep points dragged through the skin
     out = fit_surfaces(mesh, [cases[0].points, cases[1].points], opts, attachments=[cases[0].attachments, outward])
