@@ -11,7 +11,7 @@ import torch
 from ... import hermite
 from ...errors import FileFormatError, MeshError
 from ...mesh import HermiteMesh, Marker, MeshGroup
-from .records import BASIS_KIND, Element, ElementField, Node, Region, ranges
+from .records import BASIS_KIND, Element, ElementField, Node, Region, Term, ranges
 
 log = logging.getLogger(__package__)
 
@@ -25,6 +25,7 @@ def _pick_region(regions: dict[str, Region], field: str) -> Region:
 
 
 def build(regions: dict[str, Region], field: str, path: str) -> HermiteMesh:
+    """The mesh of ``field``'s highest-dimensional elements in the first region that has them (see read_ex)."""
     region = _pick_region(regions, field)
     _check_all_element_fields(region)
     dims = [d for d in sorted(region.meshes, reverse=True) if any(field in e.fields for e in region.meshes[d].values())]
@@ -33,8 +34,52 @@ def build(regions: dict[str, Region], field: str, path: str) -> HermiteMesh:
         raise FileFormatError(path, None, f"no elements define field {field!r}; element fields are {names}")
     dim = dims[0]
     elements = [e for e in region.meshes[dim].values() if field in e.fields]
+    by_field, basis = _field_maps(elements, field, dim)
+    nl = len(hermite.label_multi_indices(basis))
+    L = 2**dim * nl
+    nodeset = region.nodesets.get("nodes", {})
+    params = _NodeParams([n for n in nodeset.values() if field in n.fields], field)
 
-    # ---------------------------------------------------------------- element templates of the field
+    # ---------------------------------------------------------------- element DOF map, one template at a time
+    E = len(elements)
+    J = max(max((len(t) for t in ef.components[0].functions), default=1) for ef, _ in by_field.values())
+    dof_index = np.zeros((E, L, max(J, 1)), dtype=np.int64)
+    dof_coef = np.zeros((E, L, max(J, 1)), dtype=np.float64)
+    element_nodes = np.zeros((E, 2**dim), dtype=np.int64)
+    for ef, members in by_field.values():
+        _template_map(ef, [elements[i] for i in members], field, nodeset, params, nl,
+                      (dof_index, dof_coef, element_nodes), np.asarray(members))
+    _check_complete(region, elements, params.nodes, field, dim, path)
+    dof_index, dof_coef = _drop_zero_terms(dof_index, dof_coef)
+    element_ids = np.array([e.id for e in elements], dtype=np.int64)
+    datapoints, datapoint_ids = _datapoints(region, field)
+    try:
+        mesh = HermiteMesh(
+            torch.as_tensor(params.values, dtype=torch.float64),
+            basis,
+            dof_index,
+            torch.as_tensor(dof_coef, dtype=torch.float64),
+            element_nodes,
+            node_ids=params.ids,
+            param_node=params.row_node,
+            param_label=params.row_label,
+            param_version=params.row_version,
+            element_ids=element_ids,
+            datapoints=datapoints,
+            datapoint_ids=datapoint_ids,
+        )
+    except MeshError as exc:  # pragma: no cover - the checks above should make this unreachable
+        raise FileFormatError(path, None, f"inconsistent mesh: {exc}") from exc
+    mesh.groups = _mesh_groups(region, elements, mesh)
+    mesh.markers = _markers(region, mesh)
+    return mesh
+
+
+def _field_maps(
+    elements: list[Element], field: str, dim: int
+) -> tuple[dict[int, tuple[ElementField, list[int]]], tuple[str, ...]]:
+    """The element field templates of ``field`` (each with the indices of its elements) and the mesh's one
+    basis; refuses shapes, component counts, coordinate systems, maps and bases facemorph does not build."""
     by_field: dict[int, tuple[ElementField, list[int]]] = {}  # one entry per element field template
     for ei, e in enumerate(elements):
         tmpl = e.fields[field][0]
@@ -71,162 +116,166 @@ def build(regions: dict[str, Region], field: str, path: str) -> HermiteMesh:
                     "(unsupported: facemorph needs one map for all three coordinates)"
                 )
     assert basis is not None
-    nl = len(hermite.label_multi_indices(basis))
-    L = 2**dim * nl
+    return by_field, basis
 
-    # ---------------------------------------------------------------- nodes and parameters
-    nodeset = region.nodesets.get("nodes", {})
-    mesh_nodes = [n for n in nodeset.values() if field in n.fields]
-    Nn = len(mesh_nodes)
-    rows_node, rows_label, rows_version, values = [], [], [], []
-    max_values = max((len(n.fields[field][0][0]) for n in mesh_nodes if n.fields[field][0]), default=1)
-    lay_label = np.zeros((Nn, max_values), np.int64)  # legacy value index -> label / version (component 1)
-    lay_version = np.zeros((Nn, max_values), np.int64)
-    n_values = np.zeros(Nn, np.int64)
-    same_layout = np.ones(Nn, bool)
-    for i, n in enumerate(mesh_nodes):
-        lay, vals = n.fields[field]
-        if len(lay) != 3 or not all(isinstance(v, np.ndarray) for v in vals):
-            raise FileFormatError(n.file, n.line, f"node {n.id}: field {field!r} must be real with 3 components")
-        keys = list(dict.fromkeys(kv for comp in lay for kv in comp))
-        per = [dict(zip(comp, v.tolist())) for comp, v in zip(lay, vals)]
-        for k, v in keys:
-            rows_node.append(i)
-            rows_label.append(k)
-            rows_version.append(v)
-            values.append([p.get((k, v), 0.0) for p in per])
-        n_values[i] = len(lay[0])
-        if lay[0]:
-            lay_label[i, : len(lay[0])], lay_version[i, : len(lay[0])] = np.asarray(lay[0]).T
-        same_layout[i] = lay[0] == lay[1] == lay[2]
-    params = np.asarray(values, dtype=np.float64).reshape(-1, 3)
-    rows_node_a, rows_label_a, rows_version_a = (np.asarray(a, np.int64) for a in (rows_node, rows_label, rows_version))
-    max_version = int(rows_version_a.max()) if len(rows_version_a) else 1
-    row_table = np.full((max(Nn, 1), 8, max_version), -1, np.int64)  # (node, label, version - 1) -> row
-    row_table[rows_node_a, rows_label_a, rows_version_a - 1] = np.arange(len(rows_node_a))
-    node_ids = np.array([n.id for n in mesh_nodes], dtype=np.int64)
-    id_order = np.argsort(node_ids)
 
-    def node_index(ids: np.ndarray) -> np.ndarray:
+class _NodeParams:
+    """The mesh nodes' parameter rows, one per (node, value label, version) in file order, with the look-ups
+    the element maps need: (node, label, version) → row, and each node's component-1 value layout (for
+    legacy value indices)."""
+
+    def __init__(self, mesh_nodes: list[Node], field: str) -> None:
+        self.nodes = mesh_nodes
+        self.n = Nn = len(mesh_nodes)
+        rows_node, rows_label, rows_version, values = [], [], [], []
+        self.max_values = max((len(n.fields[field][0][0]) for n in mesh_nodes if n.fields[field][0]), default=1)
+        self.lay_label = np.zeros((Nn, self.max_values), np.int64)  # legacy value index -> label (component 1)
+        self.lay_version = np.zeros((Nn, self.max_values), np.int64)  # ... and version
+        self.n_values = np.zeros(Nn, np.int64)
+        self.same_layout = np.ones(Nn, bool)
+        for i, n in enumerate(mesh_nodes):
+            lay, vals = n.fields[field]
+            if len(lay) != 3 or not all(isinstance(v, np.ndarray) for v in vals):
+                raise FileFormatError(n.file, n.line, f"node {n.id}: field {field!r} must be real with 3 components")
+            keys = list(dict.fromkeys(kv for comp in lay for kv in comp))
+            per = [dict(zip(comp, v.tolist())) for comp, v in zip(lay, vals)]
+            for k, v in keys:
+                rows_node.append(i)
+                rows_label.append(k)
+                rows_version.append(v)
+                values.append([p.get((k, v), 0.0) for p in per])
+            self.n_values[i] = len(lay[0])
+            if lay[0]:
+                self.lay_label[i, : len(lay[0])], self.lay_version[i, : len(lay[0])] = np.asarray(lay[0]).T
+            self.same_layout[i] = lay[0] == lay[1] == lay[2]
+        self.values = np.asarray(values, dtype=np.float64).reshape(-1, 3)
+        self.row_node, self.row_label, self.row_version = (
+            np.asarray(a, np.int64) for a in (rows_node, rows_label, rows_version)
+        )
+        self.max_version = int(self.row_version.max()) if len(self.row_version) else 1
+        self.row_table = np.full((max(Nn, 1), 8, self.max_version), -1, np.int64)  # (node, label, version - 1) -> row
+        self.row_table[self.row_node, self.row_label, self.row_version - 1] = np.arange(len(self.row_node))
+        self.ids = np.array([n.id for n in mesh_nodes], dtype=np.int64)
+        self._id_order = np.argsort(self.ids)
+
+    def index(self, ids: np.ndarray) -> np.ndarray:
         """Mesh node indices of node identifiers; -1 where a node is missing or lacks the field."""
-        if not Nn:
+        if not self.n:
             return np.full(ids.shape, -1, np.int64)
-        pos = np.searchsorted(node_ids, ids, sorter=id_order).clip(0, Nn - 1)
-        idx = id_order[pos]
-        return np.where(node_ids[idx] == ids, idx, -1)
+        pos = np.searchsorted(self.ids, ids, sorter=self._id_order).clip(0, self.n - 1)
+        idx = self._id_order[pos]
+        return np.where(self.ids[idx] == ids, idx, -1)
 
-    # ---------------------------------------------------------------- element DOF map, one template at a time
-    E = len(elements)
-    J = max(max((len(t) for t in ef.components[0].functions), default=1) for ef, _ in by_field.values())
-    dof_index = np.zeros((E, L, max(J, 1)), dtype=np.int64)
-    dof_coef = np.zeros((E, L, max(J, 1)), dtype=np.float64)
-    element_nodes = np.zeros((E, 2**dim), dtype=np.int64)
-    for ef, members in by_field.values():
-        funcs = ef.components[0].functions
-        Jt = max(max((len(t) for t in funcs), default=1), 1)
-        S = max(max((len(t.sf) for terms in funcs for t in terms), default=0), 1)
-        t_node = np.full((L, Jt), -1, np.int64)  # 0-based index into the element's node list
-        t_label, t_version, t_vindex = (np.zeros((L, Jt), np.int64) for _ in range(3))
-        t_sf = np.zeros((L, Jt, S), np.int64)  # indices into [1, scale factors...]: 0 is unscaled
-        for l, terms in enumerate(funcs):
-            for j, t in enumerate(terms):
-                t_node[l, j], t_label[l, j], t_version[l, j], t_vindex[l, j] = t.node - 1, t.label, t.version, t.value_index
-                t_sf[l, j, : len(t.sf)] = t.sf
-        members_a = np.asarray(members)
-        enodes = np.stack([elements[i].fields[field][1] for i in members])  # (Eg, n_nodes) identifiers
-        sfv = np.stack([np.concatenate([[1.0], elements[i].fields[field][2]]) for i in members])
-        has = t_node >= 0
-        nid = enodes[:, np.where(has, t_node, 0)]  # (Eg, L, Jt)
-        ni = node_index(nid)
-        bad = has & (ni < 0)
+    def rows(self, ni: np.ndarray, label: np.ndarray, version: np.ndarray, has: np.ndarray) -> np.ndarray:
+        """The parameter rows of terms (node index, label, version); -1 where there is none (or no term)."""
+        ok_version = (version >= 1) & (version <= self.max_version)
+        at = self.row_table[ni.clip(0), label, (version - 1).clip(0, self.max_version - 1)]
+        return np.where(has & ok_version, at, -1)
+
+
+def _template_terms(funcs: list[tuple[Term, ...]], L: int) -> tuple[np.ndarray, ...]:
+    """One element map as ``(L, Jt)`` arrays of its terms' local node (0-based; -1: no term), label, version,
+    legacy value index, and ``(L, Jt, S)`` scale factor indices (into [1, scale factors...]: 0 is unscaled)."""
+    Jt = max(max((len(t) for t in funcs), default=1), 1)
+    S = max(max((len(t.sf) for terms in funcs for t in terms), default=0), 1)
+    t_node = np.full((L, Jt), -1, np.int64)
+    t_label, t_version, t_vindex = (np.zeros((L, Jt), np.int64) for _ in range(3))
+    t_sf = np.zeros((L, Jt, S), np.int64)
+    for l, terms in enumerate(funcs):
+        for j, t in enumerate(terms):
+            t_node[l, j], t_label[l, j], t_version[l, j], t_vindex[l, j] = t.node - 1, t.label, t.version, t.value_index
+            t_sf[l, j, : len(t.sf)] = t.sf
+    return t_node, t_label, t_version, t_vindex, t_sf
+
+
+def _first_bad(bad: np.ndarray, *arrays: np.ndarray) -> tuple[int, ...]:
+    """The first element (in template order) with a bad term, and each array's value at its first bad term."""
+    g = int(np.nonzero(bad.any((1, 2)))[0][0])
+    return (g, *(int(a[g][bad[g]][0]) for a in arrays))
+
+
+def _template_map(ef: ElementField, els: list[Element], field: str, nodeset: dict[int, Node], params: _NodeParams,
+                  nl: int, out: tuple[np.ndarray, np.ndarray, np.ndarray], members: np.ndarray) -> None:
+    """Fill the rows ``members`` of ``out`` = (dof_index, dof_coef, element_nodes) for the elements ``els`` of
+    one element field template: each term's node, label and version become a parameter row."""
+    dof_index, dof_coef, element_nodes = out
+    t_node, t_label, t_version, t_vindex, t_sf = _template_terms(ef.components[0].functions, dof_index.shape[1])
+    Jt = t_node.shape[1]
+    enodes = np.stack([e.fields[field][1] for e in els])  # (Eg, n_nodes) identifiers
+    sfv = np.stack([np.concatenate([[1.0], e.fields[field][2]]) for e in els])
+    has = t_node >= 0
+    nid = enodes[:, np.where(has, t_node, 0)]  # (Eg, L, Jt)
+    ni = params.index(nid)
+    bad = has & (ni < 0)
+    if bad.any():
+        g, n_bad = _first_bad(bad, nid)
+        why = "is not defined" if n_bad not in nodeset else f"does not define field {field!r}"
+        e = els[g]
+        raise FileFormatError(e.file, e.line, f"element {e.id} refers to node {n_bad}, which {why}")
+    label = np.broadcast_to(t_label, ni.shape).copy()
+    version = np.broadcast_to(t_version, ni.shape).copy()
+    legacy = has & (t_vindex > 0)
+    if legacy.any():  # legacy value indices: look the label and version up in each node's values
+        vi = np.broadcast_to(t_vindex, ni.shape)
+        nsafe = ni.clip(0)
+        bad = legacy & ((vi > params.n_values[nsafe]) | ~params.same_layout[nsafe])
         if bad.any():
-            g = int(np.nonzero(bad.any((1, 2)))[0][0])
-            n_bad = int(nid[g][bad[g]][0])
-            why = "is not defined" if n_bad not in nodeset else f"does not define field {field!r}"
-            e = elements[members[g]]
-            raise FileFormatError(e.file, e.line, f"element {e.id} refers to node {n_bad}, which {why}")
-        label = np.broadcast_to(t_label, ni.shape).copy()
-        version = np.broadcast_to(t_version, ni.shape).copy()
-        legacy = has & (t_vindex > 0)
-        if legacy.any():  # legacy value indices: look the label and version up in each node's values
-            vi = np.broadcast_to(t_vindex, ni.shape)
-            nsafe = ni.clip(0)
-            bad = legacy & ((vi > n_values[nsafe]) | ~same_layout[nsafe])
-            if bad.any():
-                g = int(np.nonzero(bad.any((1, 2)))[0][0])
-                e = elements[members[g]]
-                raise FileFormatError(
-                    e.file, e.line, f"element {e.id}: a value index beyond node {int(nid[g][bad[g]][0])}'s values, or "
-                    "a node whose components store different values (unsupported)"
-                )
-            vsafe = (vi - 1).clip(0, max_values - 1)
-            label = np.where(legacy, lay_label[nsafe, vsafe], label)
-            version = np.where(legacy, lay_version[nsafe, vsafe], version)
-        ok_version = (version >= 1) & (version <= max_version)
-        rows = np.where(has & ok_version, row_table[ni.clip(0), label, (version - 1).clip(0, max_version - 1)], -1)
-        bad = has & (rows < 0)
-        if bad.any():
-            g = int(np.nonzero(bad.any((1, 2)))[0][0])
-            e = elements[members[g]]
-            k, v = int(label[g][bad[g]][0]), int(version[g][bad[g]][0])
+            g, n_bad = _first_bad(bad, nid)
             raise FileFormatError(
-                e.file, e.line, f"element {e.id}: node {int(nid[g][bad[g]][0])} has no {hermite.LABEL_NAMES[k]}"
-                f"{f' version {v}' if v > 1 else ''} for field {field!r}"
+                els[g].file, els[g].line, f"element {els[g].id}: a value index beyond node {n_bad}'s values, or "
+                "a node whose components store different values (unsupported)"
             )
-        coef = np.where(has, sfv[np.arange(len(members))[:, None, None, None], t_sf[None]].prod(-1), 0.0)
-        dof_index[members_a, :, :Jt] = np.where(has, rows, 0)
-        dof_coef[members_a, :, :Jt] = coef
-        # The node of each basis node: its value function's first term, else any term of its functions.
-        for b in range(2**dim):
-            block = [l for l in range(b * nl, (b + 1) * nl) if t_node[l, 0] >= 0]
-            if block:
-                element_nodes[members_a, b] = ni[:, block[0], 0]
-            elif enodes.shape[1]:  # only zero functions: fall back on the element's node list
-                element_nodes[members_a, b] = node_index(enodes[:, min(b, enodes.shape[1] - 1)]).clip(0)
-    _check_complete(region, elements, mesh_nodes, field, dim, path)
-    # A term scaled by 0 is no term: drop it (terms keep their order), so the map is canonical, as written.
+        vsafe = (vi - 1).clip(0, params.max_values - 1)
+        label = np.where(legacy, params.lay_label[nsafe, vsafe], label)
+        version = np.where(legacy, params.lay_version[nsafe, vsafe], version)
+    rows = params.rows(ni, label, version, has)
+    bad = has & (rows < 0)
+    if bad.any():
+        g, n_bad, k, v = _first_bad(bad, nid, label, version)
+        raise FileFormatError(
+            els[g].file, els[g].line, f"element {els[g].id}: node {n_bad} has no {hermite.LABEL_NAMES[k]}"
+            f"{f' version {v}' if v > 1 else ''} for field {field!r}"
+        )
+    coef = np.where(has, sfv[np.arange(len(els))[:, None, None, None], t_sf[None]].prod(-1), 0.0)
+    dof_index[members, :, :Jt] = np.where(has, rows, 0)
+    dof_coef[members, :, :Jt] = coef
+    # The node of each basis node: its value function's first term, else any term of its functions.
+    for b in range(element_nodes.shape[1]):
+        block = [l for l in range(b * nl, (b + 1) * nl) if t_node[l, 0] >= 0]
+        if block:
+            element_nodes[members, b] = ni[:, block[0], 0]
+        elif enodes.shape[1]:  # only zero functions: fall back on the element's node list
+            element_nodes[members, b] = params.index(enodes[:, min(b, enodes.shape[1] - 1)]).clip(0)
+
+
+def _drop_zero_terms(dof_index: np.ndarray, dof_coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A term scaled by 0 is no term: drop it (terms keep their order), so the map is canonical, as written."""
     nonzero = dof_coef != 0
     order = np.argsort(~nonzero, axis=-1, kind="stable")
     dof_index = np.where(nonzero, dof_index, 0)
     dof_index = np.take_along_axis(dof_index, order, -1)
     dof_coef = np.take_along_axis(dof_coef, order, -1)
-    used = max(int(nonzero.sum(-1).max()) if E else 1, 1)
-    dof_index, dof_coef = dof_index[..., :used], dof_coef[..., :used]
-    element_ids = np.array([e.id for e in elements], dtype=np.int64)
+    used = max(int(nonzero.sum(-1).max()) if len(dof_coef) else 1, 1)
+    return dof_index[..., :used], dof_coef[..., :used]
 
-    # ---------------------------------------------------------------- data points
-    datapoints = datapoint_ids = None
+
+def _datapoints(region: Region, field: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The region's data points that define ``field``, and their identifiers (None, None without any)."""
     dps = [n for n in region.nodesets.get("datapoints", {}).values() if field in n.fields]
-    if dps:
-        pts = []
-        for n in dps:
-            lay, vals = n.fields[field]
-            if len(vals) != 3 or not all(isinstance(v, np.ndarray) for v in vals):
-                raise FileFormatError(n.file, n.line, f"data point {n.id}: field {field!r} must be real with 3 components")
-            pts.append([float(v[lay[c].index((0, 1))]) if (0, 1) in lay[c] else 0.0 for c, v in enumerate(vals)])
-        datapoints = np.asarray(pts, dtype=np.float64)
-        datapoint_ids = np.array([n.id for n in dps], dtype=np.int64)
+    if not dps:
+        return None, None
+    pts = [real3(n, field) for n in dps]
+    return np.asarray(pts, dtype=np.float64), np.array([n.id for n in dps], dtype=np.int64)
 
-    try:
-        mesh = HermiteMesh(
-            torch.as_tensor(params, dtype=torch.float64),
-            basis,
-            dof_index,
-            torch.as_tensor(dof_coef, dtype=torch.float64),
-            element_nodes,
-            node_ids=node_ids,
-            param_node=rows_node_a,
-            param_label=rows_label_a,
-            param_version=rows_version_a,
-            element_ids=element_ids,
-            datapoints=datapoints,
-            datapoint_ids=datapoint_ids,
-        )
-    except MeshError as exc:  # pragma: no cover - the checks above should make this unreachable
-        raise FileFormatError(path, None, f"inconsistent mesh: {exc}") from exc
-    mesh.groups = _mesh_groups(region, elements, mesh)
-    mesh.markers = _markers(region, mesh)
-    return mesh
+
+def real3(n: Node, field: str) -> list[float] | None:
+    """A data point's value of a real 3-component field (None where the node lacks it)."""
+    if field not in n.fields:
+        return None
+    lay, vals = n.fields[field]
+    if len(vals) != 3 or not all(isinstance(v, np.ndarray) for v in vals):
+        raise FileFormatError(n.file, n.line, f"data point {n.id}: field {field!r} must be real with 3 components")
+    return [float(v[lay[c].index((0, 1))]) if (0, 1) in lay[c] else 0.0 for c, v in enumerate(vals)]
 
 
 def _check_complete(region: Region, elements: list[Element], mesh_nodes: list[Node], field: str, dim: int,

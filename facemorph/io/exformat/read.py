@@ -11,9 +11,9 @@ import numpy as np
 
 from ...errors import FileFormatError
 from ...mesh import HermiteMesh
-from .build import build
+from .build import build, real3
 from .parse import Parser
-from .records import Node, Region
+from .records import Region
 
 log = logging.getLogger(__package__)
 
@@ -90,15 +90,6 @@ class DataPoints(NamedTuple):
 
 #: Coordinate fields of data points, in the order tried when none is named.
 DATA_FIELDS = ("data_coordinates", "marker_data_coordinates", "coordinates")
-
-
-def real3(n: Node, field: str) -> list[float] | None:
-    if field not in n.fields:
-        return None
-    lay, vals = n.fields[field]
-    if len(vals) != 3 or not all(isinstance(v, np.ndarray) for v in vals):
-        raise FileFormatError(n.file, n.line, f"data point {n.id}: field {field!r} must be real with 3 components")
-    return [float(v[lay[c].index((0, 1))]) if (0, 1) in lay[c] else 0.0 for c, v in enumerate(vals)]
 
 
 def read_datapoints(path: str | os.PathLike, field: str | None = None) -> DataPoints:
