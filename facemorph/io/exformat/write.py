@@ -47,6 +47,21 @@ def write_ex(mesh: HermiteMesh, path: str | os.PathLike, field: str = "coordinat
         MeshError: a batch of several subjects, or parameter rows that cannot be expressed in EX (two rows for
             the same node, label and version).
     """
+    u = _params(mesh)
+    region_path = "/" if not region else ("/" + region.strip("/"))
+    lines: list[str] = ["EX Version: 3", f"Region: {region_path}", "!#nodeset nodes"]
+    n_node_templates = _node_lines(mesh, u, field, lines)
+    marker_ids = _marker_lines(mesh, f"node{n_node_templates + 1}", lines)
+    face_ids = _face_lines(mesh, lines)
+    face_mesh = f", face mesh=mesh{mesh.dim - 1}d" if face_ids is not None else ""
+    _element_lines(mesh, field, face_ids, face_mesh, lines)
+    _datapoint_lines(mesh, field, f"node{n_node_templates + 2}", lines)
+    _group_lines(mesh, marker_ids, face_ids, face_mesh, lines)
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _params(mesh: HermiteMesh) -> np.ndarray:
+    """The mesh's parameters as a ``(P, 3)`` float64 array (one subject; finite)."""
     params = mesh.params.detach()
     if params.dim() > 2:
         if int(np.prod(params.shape[:-2])) != 1:
@@ -55,14 +70,11 @@ def write_ex(mesh: HermiteMesh, path: str | os.PathLike, field: str = "coordinat
     u = params.to("cpu", torch.float64).numpy()
     if not np.isfinite(u).all():
         raise MeshError("parameters contain NaN or infinity")
-    idx = mesh.dof_index.cpu().numpy()
-    coef = mesh.dof_coef.detach().cpu().to(torch.float64).numpy()
-    E, L, J = idx.shape
-    dim, nl = mesh.dim, mesh.n_labels
-    region_path = "/" if not region else ("/" + region.strip("/"))
-    lines: list[str] = ["EX Version: 3", f"Region: {region_path}", "!#nodeset nodes"]
+    return u
 
-    # ---------------------------------------------------------------- nodes
+
+def _node_lines(mesh: HermiteMesh, u: np.ndarray, field: str, lines: list[str]) -> int:
+    """Append the node templates and nodes; the number of node templates defined."""
     pn, pl, pv = mesh.param_node, mesh.param_label, mesh.param_version
     key = pn * 64 * 1024 + pl * 1024 + pv
     if len(np.unique(key)) != len(key):
@@ -100,61 +112,78 @@ def write_ex(mesh: HermiteMesh, path: str | os.PathLike, field: str = "coordinat
                 at = {(int(pl[r]), int(pv[r])): r for r in rows}
                 vals = np.array([u[at[kv]] if kv in at else np.zeros(3) for kv in want])
             lines += [" " + fmt(vals[:, c]) for c in range(3)]
+    return len(node_templates)
 
-    # ---------------------------------------------------------------- markers
+
+def _marker_lines(mesh: HermiteMesh, template: str, lines: list[str]) -> list[int]:
+    """Append the markers as nodes of node template ``template``, after the mesh nodes; their identifiers."""
     marker_ids: list[int] = []
-    if mesh.markers:
-        base = int(mesh.node_ids.max()) if mesh.n_nodes else 0
-        lines += [
-            f"Define node template: node{len(node_templates) + 1}",
-            "Shape. Dimension=0",
-            "#Fields=2",
-            f"1) marker_location, field, element_xi, #Components=1, host mesh=mesh{dim}d, host mesh dimension={dim}",
-            " 1. #Values=1 (value)",
-            "2) marker_name, field, string, #Components=1",
-            " 1. #Values=1 (value)",
-            f"Node template: node{len(node_templates) + 1}",
-        ]
-        for i, mk in enumerate(mesh.markers):
-            nid = base + 1 + i
-            marker_ids.append(nid)
-            xi = np.asarray(mk.xi, dtype=np.float64).reshape(-1)
-            if len(xi) != dim or not 0 <= int(mk.element) < E:
-                raise MeshError(f"marker {mk.name!r}: element {mk.element} / xi {xi.tolist()} do not fit the mesh")
-            lines += [f"Node: {nid}", f" {int(mesh.element_ids[mk.element])} {fmt(xi)}", f" {quote(mk.name)}"]
+    if not mesh.markers:
+        return marker_ids
+    dim = mesh.dim
+    base = int(mesh.node_ids.max()) if mesh.n_nodes else 0
+    lines += [
+        f"Define node template: {template}",
+        "Shape. Dimension=0",
+        "#Fields=2",
+        f"1) marker_location, field, element_xi, #Components=1, host mesh=mesh{dim}d, host mesh dimension={dim}",
+        " 1. #Values=1 (value)",
+        "2) marker_name, field, string, #Components=1",
+        " 1. #Values=1 (value)",
+        f"Node template: {template}",
+    ]
+    for i, mk in enumerate(mesh.markers):
+        nid = base + 1 + i
+        marker_ids.append(nid)
+        xi = np.asarray(mk.xi, dtype=np.float64).reshape(-1)
+        if len(xi) != dim or not 0 <= int(mk.element) < mesh.n_elements:
+            raise MeshError(f"marker {mk.name!r}: element {mk.element} / xi {xi.tolist()} do not fit the mesh")
+        lines += [f"Node: {nid}", f" {int(mesh.element_ids[mk.element])} {fmt(xi)}", f" {quote(mk.name)}"]
+    return marker_ids
 
-    # ---------------------------------------------------------------- faces (only when a group has faces)
-    face_groups = dim == 3 and any(len(g.faces) for g in mesh.groups.values())
-    face_ids = np.full((E, 6), -1, dtype=np.int64)
-    n_face_elements = 0
-    if face_groups:
-        for fid, rows in enumerate(face_corner_keys(mesh).values(), start=1):
-            for e, f in rows:
-                face_ids[e, f - 1] = fid
-        n_face_elements = int(face_ids.max())
-        for g_name, g in mesh.groups.items():
-            bad = [tuple(r) for r in g.faces.tolist() if face_ids[r[0], r[1] - 1] < 0]
-            if bad:
-                raise MeshError(f"group {g_name!r} has collapsed faces {bad[:5]} that EX cannot name")
-        lines += [
-            "!#mesh mesh2d, dimension=2, nodeset=nodes",
-            "Define element template: element1",
-            "Shape. Dimension=2, line*line",
-            "#Scale factor sets=0",
-            "#Nodes=0",
-            "#Fields=0",
-            "Element template: element1",
-        ]
-        lines += [f"Element: {i}" for i in range(1, n_face_elements + 1)]
 
-    # ---------------------------------------------------------------- elements
-    face_mesh = f", face mesh=mesh{dim - 1}d" if face_groups else ""
+def _face_lines(mesh: HermiteMesh, lines: list[str]) -> np.ndarray | None:
+    """Only when a group of a 3-D mesh has faces: append the face elements (numbered by their corner nodes,
+    shared where two elements share a face); each element's face identifiers ``(E, 6)``, else None."""
+    if not (mesh.dim == 3 and any(len(g.faces) for g in mesh.groups.values())):
+        return None
+    face_ids = np.full((mesh.n_elements, 6), -1, dtype=np.int64)
+    for fid, rows in enumerate(face_corner_keys(mesh).values(), start=1):
+        for e, f in rows:
+            face_ids[e, f - 1] = fid
+    n_face_elements = int(face_ids.max())
+    for g_name, g in mesh.groups.items():
+        bad = [tuple(r) for r in g.faces.tolist() if face_ids[r[0], r[1] - 1] < 0]
+        if bad:
+            raise MeshError(f"group {g_name!r} has collapsed faces {bad[:5]} that EX cannot name")
+    lines += [
+        "!#mesh mesh2d, dimension=2, nodeset=nodes",
+        "Define element template: element1",
+        "Shape. Dimension=2, line*line",
+        "#Scale factor sets=0",
+        "#Nodes=0",
+        "#Fields=0",
+        "Element template: element1",
+    ]
+    lines += [f"Element: {i}" for i in range(1, n_face_elements + 1)]
+    return face_ids
+
+
+def _element_lines(mesh: HermiteMesh, field: str, face_ids: np.ndarray | None, face_mesh: str,
+                   lines: list[str]) -> None:
+    """Append the elements: one element template per distinct map (node use, labels, general maps, which terms
+    are scaled), ``element_general`` scale factors for every coefficient that is not 1."""
+    idx = mesh.dof_index.cpu().numpy()
+    coef = mesh.dof_coef.detach().cpu().to(torch.float64).numpy()
+    E, L, J = idx.shape
+    dim, nl = mesh.dim, mesh.n_labels
     lines.append(f"!#mesh mesh{dim}d, dimension={dim}{face_mesh}, nodeset=nodes")
     basis_name = mesh.basis_name()
     templates: dict[tuple, str] = {}
     current = None
-    n_templates = 1 if face_groups else 0
+    n_templates = 1 if face_ids is not None else 0
     nonzero = coef != 0
+    pn, pl, pv = mesh.param_node, mesh.param_label, mesh.param_version
     t_node, t_label, t_version = pn[idx], pl[idx], pv[idx]  # (E, L, J) per term
     scaled = nonzero & (coef != 1.0)
     for e in range(E):
@@ -183,32 +212,39 @@ def write_ex(mesh: HermiteMesh, path: str | os.PathLike, field: str = "coordinat
             current = templates[sig]
             lines.append(f"Element template: {current}")
         lines.append(f"Element: {int(mesh.element_ids[e])}")
-        if face_groups:
+        if face_ids is not None:
             lines += [" Faces:", " " + " ".join(map(str, face_ids[e].tolist()))]
         if len(local_nodes):
             lines += [" Nodes:", " " + " ".join(map(str, mesh.node_ids[local_nodes].tolist()))]
         if scaled[e].any():
             lines += [" Scale factors:", " " + fmt(coef[e][scaled[e]])]
 
-    # ---------------------------------------------------------------- data points
-    if mesh.datapoints is not None and len(mesh.datapoints):
-        dp = np.asarray(mesh.datapoints, dtype=np.float64).reshape(-1, 3)
-        if not np.isfinite(dp).all():
-            raise MeshError("data points contain NaN or infinity")
-        ids = mesh.datapoint_ids if mesh.datapoint_ids is not None else np.arange(1, len(dp) + 1)
-        lines += [
-            "!#nodeset datapoints",
-            f"Define node template: node{len(node_templates) + 2}",
-            "Shape. Dimension=0",
-            "#Fields=1",
-            f"1) {field}, coordinate, rectangular cartesian, real, #Components=3",
-        ]
-        lines += [f" {c}. #Values=1 (value)" for c in "xyz"]
-        lines.append(f"Node template: node{len(node_templates) + 2}")
-        for i, p in zip(ids, dp):
-            lines += [f"Node: {int(i)}", " " + fmt(p)]
 
-    # ---------------------------------------------------------------- groups
+def _datapoint_lines(mesh: HermiteMesh, field: str, template: str, lines: list[str]) -> None:
+    """Append the mesh's data points (if any) to the ``datapoints`` nodeset, with node template ``template``."""
+    if mesh.datapoints is None or not len(mesh.datapoints):
+        return
+    dp = np.asarray(mesh.datapoints, dtype=np.float64).reshape(-1, 3)
+    if not np.isfinite(dp).all():
+        raise MeshError("data points contain NaN or infinity")
+    ids = mesh.datapoint_ids if mesh.datapoint_ids is not None else np.arange(1, len(dp) + 1)
+    lines += [
+        "!#nodeset datapoints",
+        f"Define node template: {template}",
+        "Shape. Dimension=0",
+        "#Fields=1",
+        f"1) {field}, coordinate, rectangular cartesian, real, #Components=3",
+    ]
+    lines += [f" {c}. #Values=1 (value)" for c in "xyz"]
+    lines.append(f"Node template: {template}")
+    for i, p in zip(ids, dp):
+        lines += [f"Node: {int(i)}", " " + fmt(p)]
+
+
+def _group_lines(mesh: HermiteMesh, marker_ids: list[int], face_ids: np.ndarray | None, face_mesh: str,
+                 lines: list[str]) -> None:
+    """Append the groups (elements, nodes, faces as face elements); the markers go to a ``marker`` group."""
+    dim = mesh.dim
     groups = dict(mesh.groups)
     if marker_ids:
         groups.setdefault("marker", MeshGroup())
@@ -220,14 +256,13 @@ def write_ex(mesh: HermiteMesh, path: str | os.PathLike, field: str = "coordinat
         if node_list:
             lines += ["!#nodeset nodes", "Node group:", ranges(node_list)]
         if len(g.faces) and dim == 3:
+            assert face_ids is not None  # a 3-D group with faces: _face_lines numbered them
             lines += ["!#mesh mesh2d, dimension=2, nodeset=nodes", "Element group:",
                       ranges(face_ids[g.faces[:, 0], g.faces[:, 1] - 1])]
         els = g.elements.tolist() + (g.faces[:, 0].tolist() if dim == 2 and len(g.faces) else [])
         if els:
             lines += [f"!#mesh mesh{dim}d, dimension={dim}{face_mesh}, nodeset=nodes", "Element group:",
                       ranges(mesh.element_ids[np.asarray(els, np.int64)])]
-
-    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def write_datapoints(path: str | os.PathLike, points, markers=None, groups=None, field: str = "data_coordinates",
