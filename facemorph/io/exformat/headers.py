@@ -239,6 +239,7 @@ class HeaderParser:
     def _element_component(
         self, fname: str, dim: int, sets: dict[str, tuple[int, int]], n_nodes: int, constant: bool
     ) -> ElementComponent:
+        """``NAME. BASIS, no modify, MAPPING.[ key=value]`` and, node based, its basis functions' runs."""
         cur = self.cur
         ln = cur.lineno
         text = cur.rest(f"component of element field {fname!r}")
@@ -251,18 +252,7 @@ class HeaderParser:
         cname, basis, modify, mapping, extra = (g.strip() for g in m.groups())
         if modify != "no modify":
             raise cur.error(f"field {fname!r}: basis modify {modify!r} is not supported (only 'no modify')", ln)
-        factors = basis.split("*")
-        kinds = [BASIS_KIND.get(b) for b in factors]
-        known = all(k is not None or b in OTHER_BASES for k, b in zip(kinds, factors))
-        if not known or len(factors) != dim:
-            raise cur.error(
-                f"field {fname!r}: unknown or unsupported basis {basis!r} for a {dim}-D element "
-                "(facemorph reads products of c.Hermite and l.Lagrange)",
-                ln,
-            )
-        n_funcs = 1
-        for k, b in zip(kinds, factors):
-            n_funcs *= 4 if k == "hermite" else 2 if k == "linear" else OTHER_BASES[b]
+        n_funcs = self._basis_functions(fname, basis, dim, ln)
         kv = key_values(extra, cur, ln) if extra else {}
         if mapping == "grid based":
             gl = cur.lineno
@@ -278,78 +268,123 @@ class HeaderParser:
             return ElementComponent(cname, basis, "field", [], 0, ln)
         if mapping not in ("standard node based", "general node based"):
             raise cur.error(f"field {fname!r}: unknown parameter mapping {mapping!r}", ln)
-        if self.version >= 2:
-            sf_set = kv.get("scale factor set")
-            if sf_set is not None and sf_set not in sets:
-                raise cur.error(f"field {fname!r}: scale factor set {sf_set!r} is not defined", ln)
-        else:
-            sf_set = basis if basis in sets else None
-        offset, count = sets[sf_set] if sf_set is not None else (0, 0)
+        sf_range = self._scale_factor_set(fname, basis, kv, sets, ln)
         cur.expect(r"#Nodes\s*=\s*(\d+)\s*", "'#Nodes=N'")
         functions: list[tuple[Term, ...]] = []
         while len(functions) < n_funcs:
-            mm, gl = cur.expect(
-                r"([0-9+\s]+)\.\s*#Values\s*=\s*(\d+)\s*",
-                f"'NODES. #Values=N' for basis function {len(functions) + 1} of {n_funcs} "
-                f"(field {fname!r} component {cname})",
-            )
-            local = [int(t) for t in mm.group(1).replace(" ", "").split("+")]
-            nv = int(mm.group(2))
-            if nv < 1 or len(functions) + nv > n_funcs:
-                raise cur.error(f"#Values={nv} exceeds the {n_funcs} basis functions of {basis}", gl)
-            if any(n < 0 or n > n_nodes for n in local) or (0 in local and len(local) > 1):
-                raise cur.error(f"local node index {mm.group(1).strip()!r} out of range 1..{n_nodes}", gl)
-            n_terms = 0 if local == [0] else len(local)
-            mv, vl = cur.expect(r"Value (labels|indices)\s*:\s*(.*)", "'Value labels:' or 'Value indices:'")
-            toks = mv.group(2).split()
-            if len(toks) != nv:
-                raise cur.error(f"#Values={nv} but {len(toks)} value labels/indices are given (wrong value count)", vl)
-            terms: list[list[tuple[int, int, int]]] = []  # per function: (label, version, value_index)
-            for tok in toks:
-                if mv.group(1) == "indices":
-                    if self.version >= 2:
-                        raise cur.error("'Value indices:' is only allowed in legacy (EX Version 1) files", vl)
-                    if not INT.match(tok) or int(tok) < 0:
-                        raise cur.error(f"invalid value index {tok!r}", vl)
-                    terms.append([] if int(tok) == 0 or n_terms == 0 else [(-1, 1, int(tok))])
-                elif tok == "zero":
-                    terms.append([])
-                else:
-                    parts = re.findall(r"[^+()]+(?:\(\d+\))?", tok)
-                    if "+".join(parts) != tok:
-                        raise cur.error(f"malformed value label expression {tok!r}", vl)
-                    if n_terms == 0 or len(parts) != n_terms:
-                        raise cur.error(
-                            f"value label expression {tok!r} has {len(parts)} terms but the local nodes "
-                            f"{mm.group(1).strip()!r} give {n_terms}",
-                            vl,
-                        )
-                    terms.append([(*_split_label(p, cur), 0) for p in parts])
-            scales: list[list[tuple[int, ...]]] = [[()] * len(t) for t in terms]
-            if count > 0 or self.version < 2:
-                ms, sl = cur.expect(r"Scale factor indices\s*:\s*(.*)", "'Scale factor indices:'")
-                stoks = ms.group(1).split()
-                if len(stoks) != nv:
-                    raise cur.error(f"#Values={nv} but {len(stoks)} scale factor index expressions are given", sl)
-                for f, stok in enumerate(stoks):
-                    per_term = stok.split("+")
-                    if len(per_term) != max(len(terms[f]), 1) and not (self.version < 2 and not terms[f]):
-                        raise cur.error(f"scale factor expression {stok!r} does not match the number of terms", sl)
-                    for t, expr in enumerate(per_term[: len(terms[f])]):
-                        idx = tuple(int(s) for s in expr.split("*")) if re.fullmatch(r"\d+(\*\d+)*", expr) else None
-                        if idx is None:
-                            raise cur.error(f"malformed scale factor index expression {stok!r}", sl)
-                        if idx == (0,):
-                            idx = ()
-                        elif any(not (offset < i <= offset + count) for i in idx):
-                            raise cur.error(
-                                f"scale factor index in {stok!r} outside its set ({offset + 1}..{offset + count})", sl
-                            )
-                        scales[f][t] = idx
-            for f in range(nv):
-                functions.append(
-                    tuple(
-                        Term(local[t], lab, ver, vi, scales[f][t]) for t, (lab, ver, vi) in enumerate(terms[f])
-                    )
-                )
+            functions += self._function_run(fname, cname, basis, (len(functions), n_funcs), n_nodes, sf_range)
         return ElementComponent(cname, basis, "node", functions, 0, ln)
+
+    def _basis_functions(self, fname: str, basis: str, dim: int, ln: int) -> int:
+        """The number of basis functions of a product basis such as ``c.Hermite*c.Hermite*l.Lagrange``."""
+        factors = basis.split("*")
+        kinds = [BASIS_KIND.get(b) for b in factors]
+        known = all(k is not None or b in OTHER_BASES for k, b in zip(kinds, factors))
+        if not known or len(factors) != dim:
+            raise self.cur.error(
+                f"field {fname!r}: unknown or unsupported basis {basis!r} for a {dim}-D element "
+                "(facemorph reads products of c.Hermite and l.Lagrange)",
+                ln,
+            )
+        n_funcs = 1
+        for k, b in zip(kinds, factors):
+            n_funcs *= 4 if k == "hermite" else 2 if k == "linear" else OTHER_BASES[b]
+        return n_funcs
+
+    def _scale_factor_set(
+        self, fname: str, basis: str, kv: dict[str, str], sets: dict[str, tuple[int, int]], ln: int
+    ) -> tuple[int, int]:
+        """The component's scale factor set as (offset, count) into the element's scale factors; (0, 0): none.
+        EX 2+ names it (``scale factor set=NAME``); legacy files name sets after the basis."""
+        if self.version >= 2:
+            sf_set = kv.get("scale factor set")
+            if sf_set is not None and sf_set not in sets:
+                raise self.cur.error(f"field {fname!r}: scale factor set {sf_set!r} is not defined", ln)
+        else:
+            sf_set = basis if basis in sets else None
+        return sets[sf_set] if sf_set is not None else (0, 0)
+
+    def _function_run(
+        self, fname: str, cname: str, basis: str, done_of: tuple[int, int], n_nodes: int, sf_range: tuple[int, int]
+    ) -> list[tuple[Term, ...]]:
+        """One run ``LOCAL_NODES. #Values=N``, its ``Value labels:`` (or legacy ``Value indices:``) and
+        ``Scale factor indices:``: the terms of its N basis functions (``done_of``: functions read, of all)."""
+        cur = self.cur
+        done, n_funcs = done_of
+        mm, gl = cur.expect(
+            r"([0-9+\s]+)\.\s*#Values\s*=\s*(\d+)\s*",
+            f"'NODES. #Values=N' for basis function {done + 1} of {n_funcs} "
+            f"(field {fname!r} component {cname})",
+        )
+        local = [int(t) for t in mm.group(1).replace(" ", "").split("+")]
+        nv = int(mm.group(2))
+        if nv < 1 or done + nv > n_funcs:
+            raise cur.error(f"#Values={nv} exceeds the {n_funcs} basis functions of {basis}", gl)
+        if any(n < 0 or n > n_nodes for n in local) or (0 in local and len(local) > 1):
+            raise cur.error(f"local node index {mm.group(1).strip()!r} out of range 1..{n_nodes}", gl)
+        n_terms = 0 if local == [0] else len(local)
+        mv, vl = cur.expect(r"Value (labels|indices)\s*:\s*(.*)", "'Value labels:' or 'Value indices:'")
+        toks = mv.group(2).split()
+        if len(toks) != nv:
+            raise cur.error(f"#Values={nv} but {len(toks)} value labels/indices are given (wrong value count)", vl)
+        # per function: (label, version, value_index) of each term
+        terms = [self._value_terms(tok, mv.group(1), n_terms, mm.group(1).strip(), vl) for tok in toks]
+        scales = self._scale_indices(nv, terms, sf_range)
+        return [
+            tuple(Term(local[t], lab, ver, vi, scales[f][t]) for t, (lab, ver, vi) in enumerate(terms[f]))
+            for f in range(nv)
+        ]
+
+    def _value_terms(self, tok: str, kind: str, n_terms: int, local_text: str, vl: int) -> list[tuple[int, int, int]]:
+        """One basis function's value label expression (``zero``, ``d/ds1+d/ds2(2)``) or legacy value index:
+        (label, version, value index) per term."""
+        cur = self.cur
+        if kind == "indices":
+            if self.version >= 2:
+                raise cur.error("'Value indices:' is only allowed in legacy (EX Version 1) files", vl)
+            if not INT.match(tok) or int(tok) < 0:
+                raise cur.error(f"invalid value index {tok!r}", vl)
+            return [] if int(tok) == 0 or n_terms == 0 else [(-1, 1, int(tok))]
+        if tok == "zero":
+            return []
+        parts = re.findall(r"[^+()]+(?:\(\d+\))?", tok)
+        if "+".join(parts) != tok:
+            raise cur.error(f"malformed value label expression {tok!r}", vl)
+        if n_terms == 0 or len(parts) != n_terms:
+            raise cur.error(
+                f"value label expression {tok!r} has {len(parts)} terms but the local nodes "
+                f"{local_text!r} give {n_terms}",
+                vl,
+            )
+        return [(*_split_label(p, cur), 0) for p in parts]
+
+    def _scale_indices(
+        self, nv: int, terms: list[list[tuple[int, int, int]]], sf_range: tuple[int, int]
+    ) -> list[list[tuple[int, ...]]]:
+        """A run's ``Scale factor indices:`` (one expression per function, ``+`` between terms, ``*`` between
+        factors, ``0`` unscaled), each index inside the component's set; all unscaled without a set (EX 2+)."""
+        cur = self.cur
+        offset, count = sf_range
+        scales: list[list[tuple[int, ...]]] = [[()] * len(t) for t in terms]
+        if not (count > 0 or self.version < 2):
+            return scales
+        ms, sl = cur.expect(r"Scale factor indices\s*:\s*(.*)", "'Scale factor indices:'")
+        stoks = ms.group(1).split()
+        if len(stoks) != nv:
+            raise cur.error(f"#Values={nv} but {len(stoks)} scale factor index expressions are given", sl)
+        for f, stok in enumerate(stoks):
+            per_term = stok.split("+")
+            if len(per_term) != max(len(terms[f]), 1) and not (self.version < 2 and not terms[f]):
+                raise cur.error(f"scale factor expression {stok!r} does not match the number of terms", sl)
+            for t, expr in enumerate(per_term[: len(terms[f])]):
+                idx = tuple(int(s) for s in expr.split("*")) if re.fullmatch(r"\d+(\*\d+)*", expr) else None
+                if idx is None:
+                    raise cur.error(f"malformed scale factor index expression {stok!r}", sl)
+                if idx == (0,):
+                    idx = ()
+                elif any(not (offset < i <= offset + count) for i in idx):
+                    raise cur.error(
+                        f"scale factor index in {stok!r} outside its set ({offset + 1}..{offset + count})", sl
+                    )
+                scales[f][t] = idx
+        return scales
