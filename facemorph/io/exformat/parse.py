@@ -127,22 +127,16 @@ class Parser(HeaderParser):
                 raise self.cur.error(f"decreasing range {part!r} in group {self.group.name!r}", ln)
             ids.extend(range(a, b + 1))
         region = self.region
-        if nodes:
-            known = region.nodesets.get(self.nodeset, {})
-            missing = [i for i in ids if i not in known]
-            if missing:
-                raise self.cur.error(
-                    f"group {self.group.name!r} names {self.nodeset} {missing[:5]} that are not defined", ln
-                )
-            self.group.nodes.setdefault(self.nodeset, []).extend(ids)
+        if nodes:  # what the group may name, what those are called, and where the group keeps them
+            known, what = region.nodesets.get(self.nodeset, {}), self.nodeset
+            lists, key = self.group.nodes, self.nodeset
         else:
-            known = region.meshes.get(self.mesh_dim, {})
-            missing = [i for i in ids if i not in known]
-            if missing:
-                raise self.cur.error(
-                    f"group {self.group.name!r} names {self.mesh_dim}-D elements {missing[:5]} that are not defined", ln
-                )
-            self.group.elements.setdefault(self.mesh_dim, []).extend(ids)
+            known, what = region.meshes.get(self.mesh_dim, {}), f"{self.mesh_dim}-D elements"
+            lists, key = self.group.elements, self.mesh_dim
+        missing = [i for i in ids if i not in known]
+        if missing:
+            raise self.cur.error(f"group {self.group.name!r} names {what} {missing[:5]} that are not defined", ln)
+        lists.setdefault(key, []).extend(ids)
 
     def _select_template(self, text: str, ln: int, table: dict, kind: str) -> None:
         m = re.fullmatch(r"\w+ template\s*:\s*(\S+)\s*", text)
