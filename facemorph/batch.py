@@ -100,8 +100,8 @@ import yaml
 from .config import ConfigError, _Lined, apply_overrides, load_yaml, parse_overrides
 from .errors import FileFormatError, MissingDependencyError
 from .io.atomic import atomic_write_text, json_safe
-from .rundir import RUN_LOCK, DirLock, _is_temp, foreign_files, mark, prepare_dir
-from .runconfig import expand_path, expand_path_value
+from .rundir import RUN_LOCK, DirLock, foreign_files, is_temp, mark, prepare_dir
+from .runconfig import LANDMARK_WORDS, PATH_KEYS, expand_path, expand_path_value, flatten, is_path_key
 
 __all__ = [
     "BatchConfig",
@@ -136,10 +136,6 @@ _ID = re.compile(r"[A-Za-z0-9_.-]+")
 #: Run-config keys a manifest may not set (the batch sets them per subject).
 _RESERVED = ("scan.path", "scan.landmarks", "scan.dataset", "scan.synthetic", "output.dir", "output.overwrite",
              "name", "include")
-#: Run-config keys that hold input paths (resolved against the manifest when a manifest sets them).
-_PATH_KEYS = ("model.host", "model.muscles", "model.folder", "scan.muscle_data", "registration.model_landmarks",
-              "registration.transform", "registration.map")
-_LANDMARK_WORDS = ("auto", "markers", "model")
 #: What the batch's run config gets in place of a scan (each subject sets its own).
 _PLACEHOLDER_SCAN = {"scan.dataset": None, "scan.synthetic": None, "scan.path": "<each subject's scan>",
                      "scan.landmarks": None}
@@ -293,23 +289,12 @@ def load_run_config(bc: BatchConfig):
             return rc.load_config(bc.run, overrides)
         data = dict(bc.run or {})
         base = Path(bc.source).parent if bc.source else None
-        inc = data.pop("include", None)
-        if inc is None:
+        if "include" not in data or data["include"] is None:
+            data.pop("include", None)
             return rc.config_from_dict(data, overrides, base=base, name=stem, source=bc.source)
-        # An inline run config with includes: merge the included files first, as runconfig does for files.
-        includes = [inc] if isinstance(inc, str) else inc
-        if not isinstance(includes, list) or not all(isinstance(i, str) for i in includes):
-            raise ConfigError(f"{at}: run.include must be a file name or a list of file names, got {inc!r}")
+        # An inline run config with includes: the included files first, as for a run-config file.
         sources: dict[str, str] = {}
-        merged: dict = {}
-        for i in includes:
-            ipath = Path(expand_path(i, base))
-            if not ipath.is_file():
-                raise ConfigError(f"{at}: run.include: no such file {ipath}")
-            merged = rc._merge(merged, rc._load_layers(ipath, (), sources))
-        data = rc._resolve_paths(data, base)
-        rc._record(sources, data, bc.source or "batch config")
-        merged = rc._merge(merged, data)
+        merged = rc.merge_includes(data, base, bc.source or "batch config", sources, where=at, key="run.include")
         return rc.config_from_dict(merged, overrides, name=stem, source=bc.source, sources=sources)
     except FileNotFoundError as exc:
         raise ConfigError(f"{at}: run: {exc.strerror or 'no such file'}: {exc.filename}") from None
@@ -331,17 +316,6 @@ class Subject:
     where: str = ""
 
 
-def _flat(d: Mapping, prefix: str = "", stop: Sequence[str] = ()) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, Mapping) and v and key not in stop:
-            out.update(_flat(v, key + ".", stop))
-        else:
-            out[key] = v
-    return out
-
-
 class _RunKeys:
     """The dotted keys of a run config (to check manifest columns and override keys)."""
 
@@ -349,7 +323,7 @@ class _RunKeys:
         from .runconfig import config_to_dict
 
         self.tree = config_to_dict(run_cfg)
-        self.flat = list(_flat(self.tree))
+        self.flat = list(flatten(self.tree))
 
     def check(self, key: str) -> str | None:
         """None when ``key`` is a run-config key a manifest may set, else the reason."""
@@ -375,9 +349,9 @@ class _RunKeys:
 def _resolve_override_paths(ov: Mapping[str, Any], base: Path) -> dict[str, Any]:
     out = dict(ov)
     for key, v in ov.items():
-        if not any(key == k or key.startswith(k + ".") for k in _PATH_KEYS):
+        if not is_path_key(key):
             continue
-        if key == "registration.model_landmarks" and v in _LANDMARK_WORDS:
+        if key == "registration.model_landmarks" and v in LANDMARK_WORDS:
             continue
         out[key] = expand_path_value(v, base)
     return out
@@ -548,7 +522,7 @@ def _read_yaml_manifest(p: Path, keys: _RunKeys | None, errors: list[str]) -> li
             errors.append(f"{p}:{lines.get('meta', line)}: meta must be a mapping, got {meta!r}")
             bad = True
             meta = {}
-        flat_ov = _flat(ov, stop=_FREE_MAPPINGS)
+        flat_ov = flatten(ov, stop=_FREE_MAPPINGS)
         olines = getattr(ov, "lines", {})
         if keys is not None:
             for k in flat_ov:
@@ -595,7 +569,7 @@ def _output_digests(run_dir: Path) -> dict:
     files = {}
     for f in sorted(q for q in run_dir.rglob("*") if q.is_file()):
         rel = f.relative_to(run_dir).as_posix()
-        if rel in ("ERROR.json", RUN_LOCK) or _is_temp(f.name):
+        if rel in ("ERROR.json", RUN_LOCK) or is_temp(f.name):
             continue
         files[rel] = {"sha256": _sha256(f), "size": f.stat().st_size}
     total = hashlib.sha256("".join(f"{k}\0{v['sha256']}\n" for k, v in files.items()).encode()).hexdigest()
@@ -656,11 +630,13 @@ def _fingerprint(cfg) -> dict:
     ``output.overwrite`` and input paths (their content is hashed instead)."""
     from .runconfig import config_to_dict
 
-    drop = {"output.dir", "output.overwrite", "scan.path", "scan.landmarks", *_PATH_KEYS}
-    flat = _flat(config_to_dict(cfg), stop=_FREE_MAPPINGS)
+    # model.landmarks stays in (its path as well as its content counts): this fingerprint's sha256 is recorded
+    # in every batch.json, and leaving out one more key would make every earlier batch's subjects look changed.
+    drop = {"output.dir", "output.overwrite", *(k.removesuffix(".*") for k in PATH_KEYS if k != "model.landmarks")}
+    flat = flatten(config_to_dict(cfg), stop=_FREE_MAPPINGS)
     out = {k: v for k, v in flat.items() if k not in drop and not any(k.startswith(d + ".") for d in drop)}
     rl = getattr(cfg.registration, "model_landmarks", None)
-    if rl in _LANDMARK_WORDS:
+    if rl in LANDMARK_WORDS:
         out["registration.model_landmarks"] = rl
     return json_safe(out)
 

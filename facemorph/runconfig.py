@@ -103,6 +103,11 @@ __all__ = [
     "input_paths",
     "expand_path",
     "expand_path_value",
+    "merge_includes",
+    "flatten",
+    "is_path_key",
+    "PATH_KEYS",
+    "LANDMARK_WORDS",
     "RESUMABLE_KEYS",
 ]
 
@@ -262,7 +267,13 @@ PATH_KEYS = (
     "registration.map",
 )
 #: Values of ``registration.model_landmarks`` that are not paths.
-_LANDMARK_WORDS = ("auto", "markers", "model")
+LANDMARK_WORDS = ("auto", "markers", "model")
+
+
+def is_path_key(key: str) -> bool:
+    """Whether the dotted ``key`` is one of :data:`PATH_KEYS` or lies below one (``scan.muscle_data.zyg``)."""
+    return any(key == k or key.startswith(k + ".") for k in (p.removesuffix(".*") for p in PATH_KEYS))
+
 
 #: Keys that may differ between a checkpointed run and its ``--resume`` (everything else must match): the
 #: round budget and the stopping tolerances (a resumed run re-decides from its last round whether it has
@@ -466,13 +477,18 @@ def _validate(cfg: RunConfig) -> None:
 
 
 # ------------------------------------------------------------------------------------------- loading
-def _flatten(d: Mapping, prefix: str = "") -> dict[str, Any]:
-    out = {}
+def flatten(d: Mapping, prefix: str = "", *, stop: Sequence[str] = (), sections: bool = False) -> dict[str, Any]:
+    """A nested mapping as ``{dotted key: value}``: its leaves (an empty mapping, or one whose dotted key is in
+    ``stop``, is a leaf); ``sections=True`` keeps every mapping's own key too, before its leaves."""
+    out: dict[str, Any] = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        out[key] = v
-        if isinstance(v, Mapping):
-            out.update(_flatten(v, key + "."))
+        if isinstance(v, Mapping) and v and key not in stop:
+            if sections:
+                out[key] = v
+            out.update(flatten(v, key + ".", stop=stop, sections=sections))
+        else:
+            out[key] = v
     return out
 
 
@@ -493,7 +509,7 @@ def _record(sources: dict[str, str], layer: Mapping, where: str) -> None:
     """Note where each key of ``layer`` came from (``file:line`` where the layer knows its lines): leaves
     always, sections only where not yet known."""
     lines = _key_lines(layer)
-    for k, v in _flatten(layer).items():
+    for k, v in flatten(layer, sections=True).items():
         w = f"{where}:{lines[k]}" if k in lines else where
         if isinstance(v, Mapping):
             sources.setdefault(k, w)
@@ -548,7 +564,7 @@ def _resolve_paths(d: dict, base: Path | None) -> dict:
                 node[leaf[:-2]] = expand_path_value(inner, base)
             continue
         v = node.get(leaf)
-        if key == "registration.model_landmarks" and v in _LANDMARK_WORDS:
+        if key == "registration.model_landmarks" and v in LANDMARK_WORDS:
             continue
         if isinstance(v, (str, list)):
             node[leaf] = expand_path_value(v, base)
@@ -572,19 +588,33 @@ def _load_layers(path: Path, stack: tuple[Path, ...], sources: dict[str, str]) -
     if path in stack:
         chain = " -> ".join(str(p) for p in stack + (path,))
         raise ConfigError(f"{stack[-1]}: include cycle: {chain}")
-    data = _read_yaml(path)
+    return merge_includes(_read_yaml(path), path.parent, str(path), sources, stack=stack + (path,))
+
+
+def merge_includes(data: Mapping, base: Path | None, source: str, sources: dict[str, str], *,
+                   where: str | None = None, key: str = "include", stack: tuple[Path, ...] = ()) -> dict:
+    """One layer of a run config (a file's content, or an inline mapping such as a batch's ``run:``) merged
+    over the files its ``include`` names (each read with its own includes; this layer's keys win), its input
+    paths resolved against ``base``; ``sources`` learns where each key came from (``source``, with lines where
+    ``data`` knows them). Errors name ``where`` (default ``source``) and ``key`` (the include key's name there).
+
+    Raises:
+        ConfigError: a bad or missing include, an include cycle (through ``stack``); FileFormatError.
+    """
+    where = source if where is None else where
+    data = copy.copy(data)  # a shallow copy keeps a YAML mapping's lines
     inc = data.pop("include", None)
     includes = [] if inc is None else ([inc] if isinstance(inc, str) else inc)
     if not isinstance(includes, list) or not all(isinstance(i, str) for i in includes):
-        raise ConfigError(f"{path}: include must be a file name or a list of file names, got {inc!r}")
+        raise ConfigError(f"{where}: {key} must be a file name or a list of file names, got {inc!r}")
     merged: dict = {}
     for i in includes:
-        ipath = Path(expand_path(i, path.parent))
+        ipath = Path(expand_path(i, base))
         if not ipath.exists():
-            raise ConfigError(f"{path}: include: no such file {ipath}")
-        merged = _merge(merged, _load_layers(ipath, stack + (path,), sources))
-    data = _resolve_paths(data, path.parent)
-    _record(sources, data, str(path))
+            raise ConfigError(f"{where}: {key}: no such file {ipath}")
+        merged = _merge(merged, _load_layers(ipath, stack, sources))
+    data = _resolve_paths(data, base)
+    _record(sources, data, source)
     return _merge(merged, data)
 
 
@@ -741,7 +771,7 @@ def input_paths(cfg: RunConfig) -> list[tuple[str, str]]:
             out.append((key, v))
     out += [("model.muscles", p) for p in m.muscles]
     out += [(f"scan.muscle_data.{k}", v) for k, v in s.muscle_data.items()]
-    if r.model_landmarks not in _LANDMARK_WORDS:
+    if r.model_landmarks not in LANDMARK_WORDS:
         out.append(("registration.model_landmarks", r.model_landmarks))
     return out
 

@@ -26,7 +26,7 @@ from pathlib import Path
 from .config import ConfigError
 
 __all__ = ["MARKER", "RUN_LOCK", "DirLock", "is_output", "is_marked", "mark", "foreign_files", "check_dir", "prepare_dir",
-           "check_resumable", "alive"]
+           "check_resumable", "alive", "is_temp"]
 
 #: The marker file of a facemorph run directory (written first).
 MARKER = ".facemorph-run"
@@ -49,7 +49,7 @@ OUTPUT_PATTERNS: tuple[str, ...] = (
 OUTPUT_DIRS = ("reference/muscles", "reference", "subject/muscles", "subject", "muscles", "figures")
 
 
-def _is_temp(name: str) -> bool:
+def is_temp(name: str) -> bool:
     """An atomic write's temporary file (:func:`facemorph.io.atomic.atomic_write`: ``.<stem>.<pid>.<hex>.tmp<suffix>``)."""
     return name.startswith(".") and ".tmp" in name
 
@@ -57,7 +57,7 @@ def _is_temp(name: str) -> bool:
 def is_output(rel: str) -> bool:
     """Whether ``rel`` (a POSIX path relative to a run directory) is a file facemorph writes there."""
     parent, _, name = rel.rpartition("/")
-    if _is_temp(name) and (not parent or parent in OUTPUT_DIRS):
+    if is_temp(name) and (not parent or parent in OUTPUT_DIRS):
         return True
     return any(fnmatch.fnmatchcase(rel, p) for p in OUTPUT_PATTERNS)
 

@@ -472,6 +472,32 @@ def test_population_config_loads_as_a_batch_config(tmp_path):
     assert run_cfg.scan.units == "mm" and run_cfg.scan.dataset is None and not run_cfg.output.figures
 
 
+def test_manifest_path_overrides_are_relative_to_the_manifest(tmp_path):
+    """Every input-path key of the run config (facemorph.runconfig.PATH_KEYS) that a manifest column sets is
+    relative to the manifest: model.landmarks too (the batch's own path-key list once lacked it, so a
+    relative one was read against the working directory)."""
+    from facemorph.batch import read_manifest
+
+    (tmp_path / "subjects.csv").write_text("id,scan,model.landmarks,model.host,registration.model_landmarks\n"
+                                           "s1,a.ply,lm.csv,host.exf,auto\n")
+    (s,) = read_manifest(tmp_path / "subjects.csv")
+    assert s.overrides == {"model.landmarks": str(tmp_path / "lm.csv"), "model.host": str(tmp_path / "host.exf"),
+                           "registration.model_landmarks": "auto"}
+
+
+def test_inline_run_config_including_a_folder_says_so(tmp_path):
+    """An inline run config's include that names a folder is refused as a folder (as a run-config file's
+    include is: one include rule), naming the batch config's line and the folder."""
+    from facemorph.batch import load_batch_config, load_run_config
+    from facemorph.config import ConfigError
+
+    (tmp_path / "inc").mkdir()
+    (tmp_path / "batch.yaml").write_text("subjects: subjects.csv\nrun: {include: inc, model: {builtin: shell}}\n")
+    with pytest.raises(ConfigError, match="is a directory") as e:
+        load_run_config(load_batch_config(tmp_path / "batch.yaml"))
+    assert f"{tmp_path / 'batch.yaml'}:2" in str(e.value) and str(tmp_path / "inc") in str(e.value)
+
+
 @pytest.mark.network
 def test_population_config_on_real_geometry(tmp_path):
     """configs/population.yaml on real-geometry subjects (facemorph.population.make_subjects: menpo3d's james
