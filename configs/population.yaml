@@ -7,7 +7,7 @@
 #   facemorph batch configs/population.yaml                 # -> runs/population/ (rerun: only what changed)
 #   facemorph batch configs/population.yaml --dry-run       # what would run, resume or be skipped, and why
 #   facemorph batch configs/population.yaml executor=dask scheduler=tcp://HOST:8786 workers=8 run.fit.max_outer=8
-# Keys: facemorph/batch.py. Paths here are relative to this file; output to the working directory.
+# Keys: docs/batch.md. Paths here are relative to this file; output to the working directory.
 subjects: ../runs/population_subjects/subjects.csv
 run:
   include: morph_subject.yaml     # model, registration and fit settings; each subject brings its own scan

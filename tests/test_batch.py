@@ -485,6 +485,20 @@ def test_manifest_path_overrides_are_relative_to_the_manifest(tmp_path):
                            "registration.model_landmarks": "auto"}
 
 
+def test_config_fingerprint_leaves_out_what_it_always_left_out():
+    """The config fingerprint's sha256 is recorded per subject in batch.json: it leaves out where a subject
+    writes and the input paths whose content is hashed, and keeps model.landmarks (as it always did), so an
+    earlier batch's done subjects stay done."""
+    from facemorph.batch.plan import _fingerprint
+    from facemorph.runconfig import config_from_dict
+
+    fp = _fingerprint(config_from_dict({"model": {"builtin": "shell"}, "scan": {"synthetic": {}}}))
+    assert "model.landmarks" in fp and fp["registration.model_landmarks"] == "auto" and "fit.max_outer" in fp
+    gone = {"output.dir", "output.overwrite", "model.host", "model.muscles", "model.folder", "scan.path",
+            "scan.landmarks", "scan.muscle_data", "registration.transform", "registration.map"}
+    assert not gone & set(fp)
+
+
 def test_inline_run_config_including_a_folder_says_so(tmp_path):
     """An inline run config's include that names a folder is refused as a folder (as a run-config file's
     include is: one include rule), naming the batch config's line and the folder."""

@@ -1,0 +1,40 @@
+"""Population batches: ``facemorph batch CONFIG [key=value ...] [--dry-run] [-q | -v]``.
+
+One template, many subjects: the single-subject run (:func:`facemorph.run.run`) once per subject of a
+manifest, on a local process pool or a Dask cluster, with a state file (``batch.json``) that makes the batch
+restartable. The batch config, the manifest, the batch directory, reruns, faults and exit codes:
+docs/batch.md. The pipeline, one module a stage: config → manifest → plan → executors (worker) → runner →
+summary; cli is ``facemorph batch``.
+"""
+
+from __future__ import annotations
+
+from .cli import cli_batch
+from .config import BatchConfig, load_batch_config, load_run_config
+from .manifest import Subject, read_manifest
+from .plan import STATE_VERSION, Plan, format_plan, plan_batch
+from .runner import EXIT_CODES, BatchResult, run_batch
+from .runner import EXIT_CONFIG as EXIT_CONFIG
+from .runner import EXIT_DONE as EXIT_DONE
+from .runner import EXIT_INTERRUPTED as EXIT_INTERRUPTED
+from .runner import EXIT_NONE_DONE as EXIT_NONE_DONE
+from .runner import EXIT_PARTIAL as EXIT_PARTIAL
+from .summary import flatten_metrics as flatten_metrics
+from .summary import format_summary as format_summary
+from .worker import WATCHDOG_PERIOD as WATCHDOG_PERIOD
+
+__all__ = [
+    "EXIT_CODES",
+    "STATE_VERSION",
+    "BatchConfig",
+    "BatchResult",
+    "Plan",
+    "Subject",
+    "cli_batch",
+    "format_plan",
+    "load_batch_config",
+    "load_run_config",
+    "plan_batch",
+    "read_manifest",
+    "run_batch",
+]
