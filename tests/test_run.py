@@ -139,10 +139,10 @@ def test_shipped_configs_load(name):
 
 @pytest.mark.parametrize("name", ["real_scan.yaml", "morph_subject.yaml"])
 def test_face_model_configs_say_what_is_missing(name, tmp_path, capsys, monkeypatch):
-    import facemorph.run
+    import facemorph.run.model
 
     monkeypatch.setitem(sys.modules, "facemorph.template", None)  # as in an installation without the face model
-    monkeypatch.setattr(facemorph.run, "_BUILTIN_CACHE", {})  # nor one built by an earlier test in this process
+    monkeypatch.setattr(facemorph.run.model, "_BUILTIN_CACHE", {})  # nor one built by an earlier test in this process
     rc = main(["fit", str(CONFIGS / name), "--run-dir", str(tmp_path / "run")])
     err = capsys.readouterr().err
     assert rc == 2 and "facemorph.template" in err and "model.builtin: fsaverage" in err
@@ -353,7 +353,8 @@ def test_run_from_mesh_files(tmp_path):
 def test_synthetic_scale_makes_another_subject():
     """``scan.synthetic.scale``: the scan, the attachment targets and the truth are scaled about the host's
     centre after the deformation."""
-    from facemorph.run import _centre, prepare
+    from facemorph.run import prepare
+    from facemorph.run.inputs import _centre
 
     base = load_config(DEMO, QUICK)
     a = prepare(base)
@@ -371,7 +372,8 @@ def test_registration_attach_pulls_model_landmarks_to_the_scan():
     those the registration rejected stay out."""
     from facemorph.builders import shell_mesh
     from facemorph.registration import Transform
-    from facemorph.run import _landmarks, _Model
+    from facemorph.run.inputs import _landmarks
+    from facemorph.run.model import Model as _Model
     from facemorph.runconfig import config_from_dict
 
     host = shell_mesh((4, 3, 1))

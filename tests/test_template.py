@@ -229,7 +229,7 @@ def test_model_landmarks_from_a_user_file_place_the_model(fsaverage, tmp_path):
     import yaml
 
     from facemorph.io.landmarks import write_landmarks
-    from facemorph.run import _load_model
+    from facemorph.run.model import load_model as _load_model
     from facemorph.runconfig import load_config
 
     _, default = fsaverage

@@ -1,0 +1,34 @@
+"""YAML-configured, resumable fitting runs: ``facemorph fit CONFIG [key=value ...] [--resume]``.
+
+:func:`run` takes a config through model → scan (→ registration) → surface fit → host-mesh transfer →
+outputs and records it in a run directory; :func:`run_many` fits several runs of one template as one batched
+problem. The run directory, rounds and resuming: docs/run.md. One module a stage: model → inputs →
+directory (and its checkpoint) → rounds → outputs and metrics, driven by drivers; cli is ``facemorph fit``'s
+printing part.
+"""
+
+from __future__ import annotations
+
+from .cli import cli_fit, round_line
+from .directory import CHECKPOINT_VERSION, checkpoint_round
+from .drivers import run, run_many
+from .inputs import Inputs, Truth, prepare
+from .metrics import RunResult, landmark_markdown, package_versions, table_markdown
+from .model import shell_face_model
+
+__all__ = [
+    "CHECKPOINT_VERSION",
+    "Inputs",
+    "RunResult",
+    "Truth",
+    "checkpoint_round",
+    "cli_fit",
+    "landmark_markdown",
+    "package_versions",
+    "prepare",
+    "round_line",
+    "run",
+    "run_many",
+    "shell_face_model",
+    "table_markdown",
+]
