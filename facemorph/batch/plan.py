@@ -13,6 +13,7 @@ from typing import Any
 
 from ..config import ConfigError
 from ..io.atomic import atomic_write_text, json_safe
+from ..run import checkpoint_round
 from ..runconfig import LANDMARK_WORDS, PATH_KEYS, flatten
 from ..rundir import RUN_LOCK, is_temp
 from .config import FREE_MAPPINGS, BatchConfig, load_batch_config, load_run_config
@@ -224,26 +225,13 @@ def _stopping_only(old: Mapping | None, new: Mapping, old_run: Mapping | None, n
     return sorted(keys) if keys and keys <= set(_STOPPING_KEYS) else None
 
 
-def _checkpoint_round(run_dir: Path) -> int | None:
-    """The round of a run directory's checkpoint, or None when it has none (or an unreadable one)."""
-    ck = run_dir / "checkpoint.pt"
-    if not ck.is_file():
-        return None
-    try:
-        import torch
-
-        return int(torch.load(ck, map_location="cpu", weights_only=True)["round"])
-    except Exception:  # noqa: BLE001 - an unreadable checkpoint is simply not resumable
-        return None
-
-
 def _decide_unrecorded(item: Item, no_resume: bool) -> None:
     """A subject that ``batch.json`` does not know: run it, or resume its checkpoint."""
     d = item.run_dir
     if (d / "DONE").exists():
         item.action, item.reason = "run", "outputs of unknown provenance (not in batch.json)"
         return
-    r = _checkpoint_round(d)
+    r = checkpoint_round(d)
     if r is not None and not (d / "FAILED").exists() and not no_resume:
         item.action, item.reason = "resume", f"not in batch.json; resuming its checkpoint (round {r})"
     else:
@@ -261,7 +249,7 @@ def _decide(item: Item, prev: Mapping | None, prev_run: Mapping | None, run_fp: 
     if keys and status in ("done", "running", "interrupted", "pending") and not no_resume:
         # Only the round budget or the stopping tolerances changed: the run goes on from its checkpoint (a
         # finished one too: it continues if it has not converged under the new settings).
-        r = _checkpoint_round(d)
+        r = checkpoint_round(d)
         if r is not None and not (d / "FAILED").exists():
             shown = ", ".join(f"{k} {prev_run.get(k)!r} -> {run_fp.get(k)!r}" if prev_run and k in run_fp else k
                               for k in keys)
@@ -284,7 +272,7 @@ def _decide(item: Item, prev: Mapping | None, prev_run: Mapping | None, run_fp: 
         return
     what = {"running": "interrupted (its batch stopped)", "interrupted": "interrupted", "pending": "pending"}.get(
         status, f"status {status!r}")
-    r = _checkpoint_round(d)
+    r = checkpoint_round(d)
     if (r is not None and not changed and not no_resume and not (d / "DONE").exists()
             and not (d / "FAILED").exists()):
         item.action, item.reason = "resume", f"{what}; resuming its checkpoint (round {r})"

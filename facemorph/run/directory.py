@@ -3,6 +3,7 @@ that a resume must match, and the checkpoint written after every round."""
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -88,8 +89,13 @@ def load_checkpoint(path: Path) -> dict:
     return ck
 
 
-def checkpoint_round(d: Path) -> int:
+def checkpoint_round(run_dir: str | os.PathLike) -> int | None:
+    """The round of a run directory's checkpoint, or None when it has none or cannot be read (not a facemorph
+    checkpoint of :data:`CHECKPOINT_VERSION`): what a resume would continue after."""
+    path = Path(run_dir) / "checkpoint.pt"
+    if not path.is_file():
+        return None
     try:
-        return int(load_checkpoint(d / "checkpoint.pt")["round"]) if (d / "checkpoint.pt").exists() else 0
-    except FacemorphError:
-        return 0
+        return int(load_checkpoint(path)["round"])
+    except (FacemorphError, KeyError, TypeError, ValueError):  # unreadable, or not a round: nothing to resume
+        return None

@@ -86,7 +86,7 @@ def run(
         return _finish(r)
     except KeyboardInterrupt:
         if r is not None:
-            log.warning("interrupted after round %d; continue with --resume", checkpoint_round(r.d))
+            log.warning("interrupted after round %d; continue with --resume", checkpoint_round(r.d) or 0)
         raise
     finally:
         runlog.close()
