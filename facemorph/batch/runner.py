@@ -18,6 +18,7 @@ from typing import Any
 
 from ..config import ConfigError
 from ..io.atomic import atomic_write_text, json_safe
+from ..run import LoggerTakeover
 from ..rundir import DirLock, foreign_files, mark, prepare_dir
 from .config import BatchConfig
 from .executors import make_executor
@@ -61,27 +62,15 @@ class _BatchLog:
     """``batch.log`` (INFO, appended) for facemorph.batch's records; other handlers see what they saw before."""
 
     def __init__(self, path: Path) -> None:
-        from ..run import _Forward  # run.py's handler (not yet public there)
-
-        self.logger = log
-        self.saved = (self.logger.level, self.logger.propagate)
-        eff = self.logger.getEffectiveLevel()
-        self.forward = _Forward(eff)
         path.parent.mkdir(parents=True, exist_ok=True)
         self.file = logging.FileHandler(path, mode="a", encoding="utf-8")
         self.file.setLevel(logging.INFO)
         self.file.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-        self.logger.setLevel(min(eff, logging.INFO))
-        self.logger.propagate = False
-        self.logger.addHandler(self.forward)
-        self.logger.addHandler(self.file)
+        self.taken = LoggerTakeover(log)
+        log.addHandler(self.file)
 
     def close(self) -> None:
-        for h in (self.forward, self.file):
-            self.logger.removeHandler(h)
-            h.close()
-        self.logger.setLevel(self.saved[0])
-        self.logger.propagate = self.saved[1]
+        self.taken.release(self.file)
 
 
 class _Signals:

@@ -13,12 +13,14 @@ from .cli import cli_fit, round_line
 from .directory import CHECKPOINT_VERSION, checkpoint_round
 from .drivers import run, run_many
 from .inputs import Inputs, Truth, prepare
+from .log import LoggerTakeover
 from .metrics import RunResult, landmark_markdown, package_versions, table_markdown
 from .model import shell_face_model
 
 __all__ = [
     "CHECKPOINT_VERSION",
     "Inputs",
+    "LoggerTakeover",
     "RunResult",
     "Truth",
     "checkpoint_round",

@@ -1,4 +1,5 @@
-"""A run's log: facemorph's records go to ``run.log`` while other handlers see what they saw before."""
+"""A run's log: facemorph's records go to ``run.log`` while other handlers see what they saw before
+(:class:`LoggerTakeover`, which the batch's ``batch.log`` uses too)."""
 
 from __future__ import annotations
 
@@ -15,21 +16,40 @@ class Forward(logging.Handler):
         logging.getLogger().handle(record)
 
 
+class LoggerTakeover:
+    """A logger that writes files of its own (``run.log``, ``batch.log``): it handles INFO and up itself and no
+    longer propagates, while the root logger's handlers keep seeing what they saw before (records from the
+    level in force before, :class:`Forward`). Add the logger's handlers after this; :meth:`release` removes
+    and closes them and puts the logger back as it was."""
+
+    def __init__(self, logger: logging.Logger) -> None:
+        self.logger = logger
+        self.saved = (logger.level, logger.propagate)
+        eff = logger.getEffectiveLevel()
+        self.forward = Forward(eff)
+        logger.setLevel(min(eff, logging.INFO))
+        logger.propagate = False
+        logger.addHandler(self.forward)
+
+    def release(self, *handlers: logging.Handler | None) -> None:
+        for h in (self.forward, *handlers):
+            if h is not None:
+                self.logger.removeHandler(h)
+                h.close()
+        self.logger.setLevel(self.saved[0])
+        self.logger.propagate = self.saved[1]
+
+
 class RunLog:
     """The run's log file: facemorph's INFO records go to ``run.log`` (buffered until the directory exists);
     other handlers keep seeing what they saw before (records from the level in force before the run)."""
 
     def __init__(self) -> None:
-        self.logger = logging.getLogger("facemorph")
-        self.saved = (self.logger.level, self.logger.propagate)
-        eff = self.logger.getEffectiveLevel()
-        self.forward = Forward(eff)
         self.memory = logging.handlers.MemoryHandler(100000, flushLevel=logging.CRITICAL + 1)
         self.memory.setLevel(logging.INFO)
         self.file: logging.Handler | None = None
-        self.logger.setLevel(min(eff, logging.INFO))
-        self.logger.propagate = False
-        self.logger.addHandler(self.forward)
+        self.taken = LoggerTakeover(logging.getLogger("facemorph"))
+        self.logger = self.taken.logger
         self.logger.addHandler(self.memory)
 
     def open(self, path: Path) -> None:
@@ -43,12 +63,7 @@ class RunLog:
         self.logger.addHandler(self.file)
 
     def close(self) -> None:
-        for h in (self.forward, self.memory, self.file):
-            if h is not None:
-                self.logger.removeHandler(h)
-                h.close()
-        self.logger.setLevel(self.saved[0])
-        self.logger.propagate = self.saved[1]
+        self.taken.release(self.memory, self.file)
 
 
 def log_line(d: Path, msg: str, level: str = "INFO") -> None:
