@@ -11,7 +11,7 @@ import torch
 
 from ..config import ConfigError
 from ..errors import FacemorphError
-from ..runconfig import RESUMABLE_KEYS, RunConfig, config_to_dict
+from ..runconfig import RESUMABLE_KEYS, RunConfig, config_to_dict, flatten
 
 CHECKPOINT_VERSION = 1
 _RUNS_ROOT = "runs"
@@ -57,19 +57,9 @@ def choose_run_dir(cfg: RunConfig, run_dir, resume: bool) -> Path:
 
 
 def config_fingerprint(cfg: RunConfig) -> dict:
-    """The config's keys that decide the fit (all but :data:`RESUMABLE_KEYS`), flattened."""
-
-    def flat(d, prefix=""):
-        out = {}
-        for k, v in d.items():
-            key = f"{prefix}{k}"
-            if isinstance(v, dict) and v and k != "muscle_data":
-                out.update(flat(v, key + "."))
-            else:
-                out[key] = v
-        return out
-
-    return {k: v for k, v in flat(config_to_dict(cfg)).items()
+    """The config's keys that decide the fit (all but :data:`RESUMABLE_KEYS`), flattened (``scan.muscle_data``
+    stays one value, as checkpoints have recorded it)."""
+    return {k: v for k, v in flatten(config_to_dict(cfg), stop=("scan.muscle_data",)).items()
             if not any(k == r or (r.endswith(".") and k.startswith(r)) for r in RESUMABLE_KEYS)}
 
 
