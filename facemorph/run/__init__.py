@@ -16,6 +16,7 @@ from .inputs import Inputs, Truth, prepare
 from .log import LoggerTakeover
 from .metrics import RunResult, landmark_markdown, package_versions, table_markdown
 from .model import shell_face_model
+from .rounds import stop_reason
 
 __all__ = [
     "CHECKPOINT_VERSION",
@@ -32,5 +33,6 @@ __all__ = [
     "run",
     "run_many",
     "shell_face_model",
+    "stop_reason",
     "table_markdown",
 ]
