@@ -33,7 +33,7 @@ def _append_jsonl(path: Path, rec: dict) -> None:
 
 @dataclass
 class ActiveRun:
-    """One subject's run between :func:`_begin` and :func:`_finish`."""
+    """One subject's run between its start and its finish (facemorph.run.drivers), in memory."""
 
     cfg: RunConfig
     inp: Inputs
