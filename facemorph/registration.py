@@ -37,6 +37,7 @@ from torch import Tensor
 
 from .errors import FacemorphError, FileFormatError, require
 from .io.landmarks import LandmarkError, match_landmarks
+from .landmark_names import IBUG68_RIGID
 
 __all__ = [
     "LandmarkError",
@@ -57,10 +58,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-#: iBUG-68 landmarks on rigid parts of the face: the nose bridge (27–30) and the inner and outer eye corners
-#: (36, 39, 42, 45); the forehead above the brows is rigid too but has no landmark.
-IBUG68_RIGID = ("lm27", "lm28", "lm29", "lm30", "lm36", "lm39", "lm42", "lm45")
 
 
 # ---------------------------------------------------------------------------------------------- helpers

@@ -72,6 +72,7 @@ from torch import Tensor
 from . import hermite
 from .builders import structured_mesh
 from .errors import FacemorphError
+from .landmark_names import IBUG68_NAMES, LANDMARK_ALIASES, MODEL_LANDMARKS, canonical_name
 from .mesh import HermiteMesh, Marker, MeshGroup
 
 __all__ = [
@@ -103,60 +104,7 @@ MUSCLE_NAMES = (
     "buccinator_right",
 )
 
-#: iBUG-68 index names -> canonical names (0-based ``lmNN``; lm00 .. lm16 run from the subject's right).
-IBUG68_NAMES = {
-    "lm00": "jaw_right",
-    "lm16": "jaw_left",
-    "lm08": "menton",
-    "lm27": "nasion",
-    "lm30": "pronasale",
-    "lm33": "subnasale",
-    "lm36": "exocanthion_right",
-    "lm39": "endocanthion_right",
-    "lm42": "endocanthion_left",
-    "lm45": "exocanthion_left",
-    "lm48": "cheilion_right",
-    "lm54": "cheilion_left",
-}
-
-#: Accepted aliases (lower case) -> canonical landmark names.
-LANDMARK_ALIASES = {
-    "n": "nasion",
-    "nas": "nasion",
-    "left_preauricular": "lpa",
-    "right_preauricular": "rpa",
-    "preauricular_left": "lpa",
-    "preauricular_right": "rpa",
-    "tragion_left": "lpa",
-    "tragion_right": "rpa",
-    "nose_tip": "pronasale",
-    "prn": "pronasale",
-    "sn": "subnasale",
-    "mouth_centre": "stomion",
-    "mouth_center": "stomion",
-    "sto": "stomion",
-    "chin": "menton",
-    "me": "menton",
-    "gnathion": "menton",
-    "mouth_left": "cheilion_left",
-    "mouth_right": "cheilion_right",
-    "mouth_corner_left": "cheilion_left",
-    "mouth_corner_right": "cheilion_right",
-    "eye_outer_left": "exocanthion_left",
-    "eye_outer_right": "exocanthion_right",
-    "eye_inner_left": "endocanthion_left",
-    "eye_inner_right": "endocanthion_right",
-    "ex_left": "exocanthion_left",
-    "ex_right": "exocanthion_right",
-    "en_left": "endocanthion_left",
-    "en_right": "endocanthion_right",
-    **IBUG68_NAMES,
-}
-
-_CANONICAL = (
-    "nasion", "pronasale", "subnasale", "stomion", "menton", "cheilion_left", "cheilion_right",
-    "exocanthion_left", "exocanthion_right", "endocanthion_left", "endocanthion_right",
-)
+_CANONICAL = MODEL_LANDMARKS  # (the name callers of this module used)
 
 # Facial proportions (mm for a face whose nasion–menton distance is 120 mm): offsets in the face's tangent
 # plane, x towards the subject's left, y up.
@@ -359,8 +307,7 @@ def canonical_landmarks(landmarks: Mapping[str, object] | None) -> dict[str, np.
             q = np.asarray(p, dtype=np.float64).reshape(3)
         except (TypeError, ValueError):
             raise TemplateError(f"landmark {name!r} is not a point (x, y, z): {p!r}") from None
-        key = str(name).strip()
-        canon = LANDMARK_ALIASES.get(key.lower(), key.lower() if key.lower() in _CANONICAL + ("lpa", "rpa") else key)
+        canon = canonical_name(name)
         if not np.isfinite(q).all():
             log.info("landmark %r is not finite; left out", name)
             continue
