@@ -64,6 +64,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .errors import FacemorphError, FileFormatError, MeshError
+from .landmark_names import MODEL_LANDMARKS
 
 __all__ = [
     "RECIPES",
@@ -127,10 +128,7 @@ PARAMETER_RANGES = {
     "rigid": {"rotation_deg": (-12.0, 12.0), "translation": (-20.0, 20.0)},
 }
 
-_FACE_MODEL_NAMES = (
-    "nasion", "pronasale", "subnasale", "stomion", "menton", "cheilion_left", "cheilion_right",
-    "exocanthion_left", "exocanthion_right", "endocanthion_left", "endocanthion_right",
-)
+_FACE_MODEL_NAMES = MODEL_LANDMARKS  # the face model's own landmarks
 
 
 # ================================================================================================ frames and maps
