@@ -63,6 +63,9 @@ def figure(path: str) -> None:
 
     from facemorph import data
     from facemorph import template as T
+    from facemorph.landmark_names import MODEL_LANDMARKS
+    from facemorph.template.frame import choose_frame, point_angles
+    from facemorph.template.surface import Surface, cast_rays, check_surface, directions
 
     head = data.fsaverage_head()
     cases = [("fsaverage (MRI average scalp)", head.vertices, head.triangles, T.canonical_landmarks(head.fiducials),
@@ -70,17 +73,17 @@ def figure(path: str) -> None:
     cases += [(n, V, F, t, GIVEN["frame"]) for n, V, F, t in _faces()]
     fig, axs = plt.subplots(1, 3, figsize=(13, 6))
     for ax, (name, V, F, lms, given) in zip(axs, cases):
-        V, F = T._surface(V, F)
-        surf = T._Surface(V, F)
-        centre, frame, _ = T._choose_frame(surf, {k: lms[k] for k in given}, None, None)
-        th0 = T._angles(centre, frame, lms["nasion"])[0][0]
+        V, F = check_surface(V, F)
+        surf = Surface(V, F)
+        centre, frame, _ = choose_frame(surf, {k: lms[k] for k in given}, None, None)
+        th0 = point_angles(centre, frame, lms["nasion"])[0][0]
         e = np.arange(-80, 80.01, 0.25) * _DEG
-        r, _ = T._cast(surf, centre, frame, th0 + np.array([-1.0, 0.0, 1.0]) * _DEG, e)
-        P = (r[1][:, None] * T._directions(np.full(len(e), th0), e, frame)) @ frame.T
+        r, _ = cast_rays(surf, centre, frame, th0 + np.array([-1.0, 0.0, 1.0]) * _DEG, e)
+        P = (r[1][:, None] * directions(np.full(len(e), th0), e, frame)) @ frame.T
         ax.plot(P[:, 0], P[:, 2], "-k", lw=1.5)
         for k, p in lms.items():
             q = (p - centre) @ frame.T
-            if abs(q[1]) < 8 and k in T._CANONICAL:
+            if abs(q[1]) < 8 and k in MODEL_LANDMARKS:
                 ax.plot(q[0], q[2], "o", ms=5)
                 ax.annotate(k, (q[0], q[2]), xytext=(4, 0), textcoords="offset points", fontsize=8)
         ax.set_aspect("equal")
