@@ -157,7 +157,7 @@ def _close_ring(m: HermiteMesh) -> HermiteMesh:
 
 
 def muscle_mesh(chart: FaceChart, spec, host: HermiteMesh, shape: Sequence[int], dtype, device
-                 ) -> tuple[HermiteMesh, float]:
+                ) -> tuple[HermiteMesh, float]:
     """The muscle's mesh and the length (mm) of its mid-line t = (t₁, ½, ½)."""
     # The muscle must lie inside the region (s ∈ [0, 1]³, with a margin): sample its boundary in t.
     g = _muscle_grid(chart, spec)

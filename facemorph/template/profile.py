@@ -12,7 +12,7 @@ __all__ = ["profile_keypoints", "profile_notches"]
 
 
 def profile_keypoints(chart_theta: float, th_grid: np.ndarray, e_grid: np.ndarray, r: np.ndarray,
-                       frame: np.ndarray, lms_angles: dict[str, tuple[float, float]]) -> dict[str, float]:
+                      frame: np.ndarray, lms_angles: dict[str, tuple[float, float]]) -> dict[str, float]:
     """Elevations of nasion, pronasale and menton on the midline (given ones kept, the rest estimated)."""
     i = int(np.argmin(np.abs(th_grid - chart_theta)))
     prof = r[i]
@@ -92,7 +92,7 @@ def _turns_back(f: np.ndarray, u: np.ndarray, valid: np.ndarray, j: int, arc: fl
 
 
 def profile_notches(theta: float, e: np.ndarray, r: np.ndarray, frame: np.ndarray, e_prn: float,
-                     e_men: float) -> dict[str, float]:
+                    e_men: float) -> dict[str, float]:
     """Elevations of the subnasale and the stomion on a midline profile ``r`` (ray-cast radii at ``e``), from
     the pronasale ``e_prn`` and menton ``e_men`` elevations: the subnasale is the deepest point behind the
     chord from the pronasale to the upper lip (the profile's most forward point 15-35 % of the way down to

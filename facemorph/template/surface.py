@@ -101,8 +101,42 @@ def directions(theta: np.ndarray, elev: np.ndarray, frame: np.ndarray) -> np.nda
     return local @ frame
 
 
+def _intersect(V: np.ndarray, F: np.ndarray, tri: np.ndarray, centre: np.ndarray, d: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Möller–Trumbore for rays from ``centre`` along ``d`` ``(K, 3)`` against triangles ``tri`` ``(K,)``: whether
+    each ray hits its triangle in front of the centre, and the distance along the ray."""
+    p0 = V[F[tri, 0]]
+    e1 = V[F[tri, 1]] - p0
+    e2 = V[F[tri, 2]] - p0
+    pv = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, pv)
+    good = np.abs(det) > 1e-14 * np.einsum("ij,ij->i", e1, e1)
+    inv = np.where(good, 1.0 / np.where(good, det, 1.0), 0.0)
+    tv = centre - p0
+    uu = np.einsum("ij,ij->i", tv, pv) * inv
+    qv = np.cross(tv, e1)
+    vv = np.einsum("ij,ij->i", d, qv) * inv
+    t = np.einsum("ij,ij->i", e2, qv) * inv
+    eps = 1e-9
+    return good & (uu >= -eps) & (vv >= -eps) & (uu + vv <= 1 + eps) & (t > 0), t
+
+
+def _keep_outermost(ray: np.ndarray, th: np.ndarray, trh: np.ndarray, best_t: np.ndarray, best_tri: np.ndarray
+                    ) -> None:
+    """Record in ``best_t``/``best_tri`` (per ray, in place) the farthest of the hits (ray index, distance,
+    triangle) where it lies beyond the farthest so far."""
+    if len(ray):
+        order = np.lexsort((th, ray))
+        ray, th, trh = ray[order], th[order], trh[order]
+        last = np.r_[ray[1:] != ray[:-1], True]
+        ray, th, trh = ray[last], th[last], trh[last]
+        better = th > best_t[ray]
+        best_t[ray[better]] = th[better]
+        best_tri[ray[better]] = trh[better]
+
+
 def cast_rays(surf: Surface, centre: np.ndarray, frame: np.ndarray, theta: np.ndarray, elev: np.ndarray,
-          min_cos: float = 0.1, chunk: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
+              min_cos: float = 0.1, chunk: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
     """Cast rays from ``centre`` along d(θ_i, e_j) for uniform grids ``theta`` (M1,), ``elev`` (M2,).
 
     Returns the distance to the outermost hit ``(M1, M2)`` and the cosine between the ray and the outward
@@ -148,31 +182,8 @@ def cast_rays(surf: Surface, centre: np.ndarray, frame: np.ndarray, theta: np.nd
             local = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)
             ii = i0[tri] + local // nj[tri]
             jj = j0[tri] + local % nj[tri]
-            d = directions(theta[ii], elev[jj], frame)
-            p0 = V[F[tri, 0]]
-            e1 = V[F[tri, 1]] - p0
-            e2 = V[F[tri, 2]] - p0
-            pv = np.cross(d, e2)
-            det = np.einsum("ij,ij->i", e1, pv)
-            good = np.abs(det) > 1e-14 * np.einsum("ij,ij->i", e1, e1)
-            inv = np.where(good, 1.0 / np.where(good, det, 1.0), 0.0)
-            tv = centre - p0
-            uu = np.einsum("ij,ij->i", tv, pv) * inv
-            qv = np.cross(tv, e1)
-            vv = np.einsum("ij,ij->i", d, qv) * inv
-            t = np.einsum("ij,ij->i", e2, qv) * inv
-            eps = 1e-9
-            hit = good & (uu >= -eps) & (vv >= -eps) & (uu + vv <= 1 + eps) & (t > 0)
-            ray = (ii * M2 + jj)[hit]
-            th, trh = t[hit], tri[hit]
-            if len(ray):
-                order = np.lexsort((th, ray))
-                ray, th, trh = ray[order], th[order], trh[order]
-                last = np.r_[ray[1:] != ray[:-1], True]
-                ray, th, trh = ray[last], th[last], trh[last]
-                better = th > best_t[ray]
-                best_t[ray[better]] = th[better]
-                best_tri[ray[better]] = trh[better]
+            hit, t = _intersect(V, F, tri, centre, directions(theta[ii], elev[jj], frame))
+            _keep_outermost((ii * M2 + jj)[hit], t[hit], tri[hit], best_t, best_tri)
             start = stop
     r = np.full(M1 * M2, np.nan)
     cos = np.full(M1 * M2, np.nan)
