@@ -98,8 +98,8 @@ class _FloatPairs(dict):
 
 @dataclass
 class FaceChart:
-    """The map φ from host grid coordinates to space (see the module notes), kept so that a model can be
-    rebuilt, refined or given more muscles.
+    """The map φ from host grid coordinates to space (``docs/design.md``, the face model), kept so that a
+    model can be rebuilt, refined or given more muscles.
 
     Attributes:
         centre: ``(3,)`` chart centre c (mm). frame: ``(3, 3)`` rows forward, left, up.

@@ -187,7 +187,8 @@ def muscle_mesh(chart: FaceChart, spec, host: HermiteMesh, shape: Sequence[int],
 
 
 def muscle_specs(chart: FaceChart) -> list:
-    """Anatomical placement of the muscles in the chart, from the key points (see the module notes)."""
+    """Anatomical placement of the muscles in the chart, from the key points (``docs/design.md``, the face
+    model)."""
     kp, k = chart.keypoints, chart.scale
     specs: list = []
     for side, sgn in (("left", 1.0), ("right", -1.0)):
