@@ -157,6 +157,7 @@ class _Coverage:
 
 
 def _coverage(surf: Surface, centre: np.ndarray, frame: np.ndarray) -> _Coverage:
+    """Rays from the chart centre over the forward hemisphere; refused when almost none finds skin."""
     th_g = np.arange(-90, 90 + 1e-9, 1.0) * DEG
     e_g = np.arange(-80, 80 + 1e-9, 1.0) * DEG
     r_g, _ = cast_rays(surf, centre, frame, th_g, e_g)

@@ -151,6 +151,8 @@ class FaceModel:
 
 
 def jsonable(d):
+    """``d`` made plain for :func:`json.dumps`: keys as strings, numpy arrays and scalars as Python lists and
+    numbers (floats as they are: ``model.json`` keeps a NaN as ``NaN``)."""
     if isinstance(d, dict):
         return {str(k): jsonable(v) for k, v in d.items()}
     if isinstance(d, (list, tuple)):
