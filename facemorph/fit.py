@@ -29,7 +29,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -799,8 +799,8 @@ class _Round:
 
 
 def _measure(prob: _Problem, u: Tensor, previous: _Round | None = None) -> _Round:
-    """Project the data onto the fitting faces exactly, weigh them, summarise (``previous``: the round whose
-    projection seeds the Newton solves; the rounds pass the reference's, as a fit resumed from ``u`` does)."""
+    """Project the data onto the fitting faces exactly, weigh them, summarise (``previous``: the round
+    before, whose projection seeds the Newton solves: the same minima, found in fewer steps)."""
     from .projection import project_to_faces
 
     with torch.no_grad():
@@ -816,6 +816,33 @@ def _measure(prob: _Problem, u: Tensor, previous: _Round | None = None) -> _Roun
             p = project_to_faces(mesh, prob.pts, faces=prob.faces, resolution=prob.opts.resolution, start=start)
     w = _weights(p, prob.opts, prob.selected)
     return _Round(u, p, w, [projection_metrics(p.distance[b], w[b]) for b in range(prob.B)])
+
+
+def _subject_projection(prob: _Problem, state: _Round, b: int) -> dict[str, Tensor]:
+    """Subject ``b``'s exact projection in ``state`` (its ``N`` rows), as ``on_round`` hands it out."""
+    n = prob.n_pts[b]
+    return {k: t[b, :n].detach() for k, t in zip(state.proj._fields, state.proj)}
+
+
+def _restore_projection(prob: _Problem, state: _Round, stored) -> _Round:
+    """``state`` with each subject's stored projection (``initial_projection``) in place of the one just
+    measured, and its weights and metrics from it."""
+    if len(stored) != prob.B:
+        raise MeshError(f"initial_projection: {len(stored)} entries for {prob.B} subjects")
+    fields = [t.clone() for t in state.proj]
+    for b, s in enumerate(stored):
+        if s is None:
+            continue
+        n = prob.n_pts[b]
+        for k, name in enumerate(state.proj._fields):
+            t = torch.as_tensor(s[name]).to(fields[k].device, fields[k].dtype)
+            if t.shape != fields[k][b, :n].shape:
+                raise MeshError(f"initial_projection: subject {b}'s {name} has shape {tuple(t.shape)}, the fit's "
+                                f"{tuple(fields[k][b, :n].shape)}")
+            fields[k][b, :n] = t
+    proj = type(state.proj)(*fields)
+    w = _weights(proj, prob.opts, prob.selected)
+    return _Round(state.u, proj, w, [projection_metrics(proj.distance[b], w[b]) for b in range(prob.B)])
 
 
 def _objective_fn(prob: _Problem, data):
@@ -1024,7 +1051,7 @@ def fit_surface(
         dtype=dtype,
         threads=threads,
         progress=progress,
-        on_round=None if on_round is None else (lambda b, rec, u: on_round(rec, u)),
+        on_round=None if on_round is None else (lambda b, rec, u, _proj: on_round(rec, u)),
     )
     if isinstance(res, BaseException):
         raise res
@@ -1048,7 +1075,8 @@ def fit_surfaces(
     measure_reference: bool = True,
     threads: int | str | None = "auto",
     progress: bool = False,
-    on_round: Callable[[int, dict, Tensor], bool | None] | None = None,
+    on_round: Callable[[int, dict, Tensor, dict], bool | None] | None = None,
+    initial_projection: Sequence[Mapping[str, Tensor] | None] | None = None,
 ) -> list[FitResult | FitError]:
     """Fit one template to B subjects' points as one batched problem (the leading batch dimension of the
     parameters): one projection, one objective evaluation and one inner solver call serve all subjects.
@@ -1065,9 +1093,14 @@ def fit_surfaces(
 
     ``threads``: torch and BLAS threads for the fit (:func:`facemorph.threads.resolve`; ``"auto"``: one
     unless the problem is large and cores are free; ``None``: the current settings), restored after.
-    ``progress``: a progress bar of the rounds (``tqdm.auto``). ``on_round(b, record, params)``: called
-    after each subject's round with the parameters ``(P, 3)`` it ended at; True stops that subject (a batch
-    of runs checkpoints every round there and stops each at its own round budget).
+    ``progress``: a progress bar of the rounds (``tqdm.auto``). ``on_round(b, record, params, projection)``:
+    called after each subject's round with the parameters ``(P, 3)`` it ended at and the exact projection of
+    its points there (a dict of :class:`~facemorph.projection.Projection`'s fields, ``N`` rows each); True
+    stops that subject (a batch of runs checkpoints every round there and stops each at its own round
+    budget). ``initial_projection``: per subject, that projection for its ``initial`` parameters: the fit then
+    starts from it instead of projecting afresh, and goes on exactly as the fit that checkpointed it would
+    have (a fresh projection is seeded by the reference's, not by the rounds before, and can differ in the
+    last digits: 1e-5 mm in the end).
 
     Returns:
         one :class:`FitResult` or :class:`FitError` per subject, in order.
@@ -1095,7 +1128,7 @@ def fit_surfaces(
     try:
         with limited(resolve(threads, n_unknowns)):
             return _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, truth, callback,
-                                 initial, device, dtype, on_round)
+                                 initial, device, dtype, on_round, initial_projection)
     finally:
         if bar is not None:
             bar.close()
@@ -1131,7 +1164,7 @@ def _landmark_tensors(prob: _Problem, landmarks, p_ref) -> tuple | None:
 
 
 def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, truth, callback, initial, device,
-                  dtype, on_round=None):
+                  dtype, on_round=None, initial_projection=None):
     """:func:`fit_surfaces` under its thread setting."""
     t_start = time.perf_counter()
     prob, u_start = _prepare(mesh, points, opts, weights, normals, attachments, initial, device, dtype)
@@ -1156,6 +1189,8 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
     first = _Round(u0.expand(B, *u0.shape), p_ref, _weights(p_ref, opts, prob.selected), [])
     first.metrics = [projection_metrics(p_ref.distance[b], first.w[b]) for b in range(B)]
     state = _measure(prob, u_start, first) if started else first
+    if started and initial_projection is not None:
+        state = _restore_projection(prob, state, initial_projection)
     m0 = first.metrics
     for b in range(B):
         if state.metrics[b]["points_used"] == 0:
@@ -1185,10 +1220,10 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
         if pre is None:
             pre = _Preconditioners(prob, state.u, _data_blocks(prob, state.proj, state.w, data), active)
         else:
-            # Refactored at every round's start, from the round's state alone, and that state's projection is
-            # seeded from the reference's (below), so a round resumed from its checkpoint starts exactly as the
-            # uninterrupted one did. (Reusing the previous round's factor where the mesh barely moved saved a
-            # factorization at times, but a resumed fit does not have it: its rounds ended 1e-5 mm apart.)
+            # Refactored at every round's start, from the round's state alone, so a round resumed from its
+            # checkpoint (parameters and projection: initial_projection) starts exactly as the uninterrupted one
+            # did. (Reusing the previous round's factor where the mesh barely moved saved a factorization at
+            # times, but a resumed fit does not have it: their rounds ended 3e-3 mm apart.)
             pre.update(prob, state.u, _data_blocks(prob, state.proj, state.w, data), active)
         kinds.add(pre.kind)
         fun = _objective_fn(prob, data)
@@ -1248,7 +1283,7 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
             reports.update(inversions(x, folded))
         with torch.no_grad():
             u_new = torch.where(active[:, None, None], prob.params(x), state.u).detach()
-        prev, state = state, _measure(prob, u_new, first)  # seeded from the reference: as a resumed fit is
+        prev, state = state, _measure(prob, u_new, state)
         # The next round's data term, and the predicted remaining decrease ½ gᵀ P g at the round's end with its
         # projections and weights and this round's factor: what another round would still gain.
         data = _data_term(prob, state)
@@ -1332,7 +1367,8 @@ def _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, 
             )
             if callback is not None:
                 callback(b, rec)
-            if on_round is not None and on_round(b, rec, u_new[b].detach()) and reason is None:
+            if on_round is not None and on_round(b, rec, u_new[b].detach(), _subject_projection(prob, state, b)) \
+                    and reason is None:
                 reason = "stopped"
             if reason is not None:
                 stop[b] = reason

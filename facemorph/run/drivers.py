@@ -114,6 +114,7 @@ def _start(cfg: RunConfig, inp: Inputs, d: Path, lock, resume: bool, runlog: Run
 
     fingerprint = json.dumps(json_safe(config_fingerprint(cfg)), sort_keys=True)
     params, history, converged, resumed_from = inp.host.params.detach().to("cpu", torch.float64).clone(), [], False, None
+    projection = None
     if resume and (d / "checkpoint.pt").exists():
         ck = load_checkpoint(d / "checkpoint.pt")
         old, now = json.loads(ck["fingerprint"]), json.loads(fingerprint)
@@ -132,6 +133,7 @@ def _start(cfg: RunConfig, inp: Inputs, d: Path, lock, resume: bool, runlog: Run
             raise ConfigError(f"--resume {d}: checkpoint parameters {tuple(params.shape)} do not fit the host "
                               f"{tuple(inp.host.params.shape)}")
         history, converged, resumed_from = list(ck["history"]), bool(ck["converged"]), int(ck["round"])
+        projection = ck.get("projection")  # the round's projection: the resumed fit goes on from it exactly
         if history:  # the stopping tolerances may have changed: converged as the last round says under them
             converged = converged_under(history[-1], cfg.fit, converged)
     if resume:
@@ -160,7 +162,7 @@ def _start(cfg: RunConfig, inp: Inputs, d: Path, lock, resume: bool, runlog: Run
         inp.transform.to_json(d / "transform.json")
     log.info("model %s: %r; %d muscles %s", inp.model_source, inp.host, len(inp.muscles), list(inp.muscles))
     log.info("data: %s, %d points", inp.scan_source, len(inp.points))
-    return ActiveRun(cfg, inp, d, fingerprint, params, history, converged, resumed_from, t0, lock)
+    return ActiveRun(cfg, inp, d, fingerprint, params, history, converged, resumed_from, t0, lock, projection)
 
 
 def _failed(r: ActiveRun, exc: FitError) -> None:

@@ -45,6 +45,7 @@ class ActiveRun:
     resumed_from: int | None
     t0: float
     lock: Any = None  # the run directory's facemorph.rundir.DirLock, held until the run ends
+    projection: dict | None = None  # the exact projection at ``params`` (fit_surfaces' on_round), when known
 
     @property
     def pending(self) -> bool:
@@ -75,12 +76,13 @@ def fit_rounds(runs: Sequence[ActiveRun], callback: Callable[[int, dict], None] 
     if not act:
         return errors
 
-    def on_round(b: int, rec: dict, u: Tensor) -> bool:
+    def on_round(b: int, rec: dict, u: Tensor, projection: dict) -> bool:
         """Record, checkpoint and report run ``act[b]``'s round; True once it has run all its rounds."""
         i = act[b]
         r = runs[i]
         k = len(r.history) + 1
         r.params = u.detach().to("cpu", torch.float64).clone()
+        r.projection = {name: t.detach().cpu().clone() for name, t in projection.items()}
         rec = dict(rec)
         r.converged = bool(rec["converged"])  # the fit's own stopping rule (fit.STOP_REASONS)
         V = float(ref.with_params(r.params).volume())
@@ -101,6 +103,7 @@ def fit_rounds(runs: Sequence[ActiveRun], callback: Callable[[int, dict], None] 
         write_checkpoint(r.d / "checkpoint.pt", {
             "version": CHECKPOINT_VERSION, "round": k, "params": r.params, "history": r.history,
             "converged": r.converged, "fingerprint": r.fingerprint, "points_sha256": r.inp.digest,
+            "projection": r.projection,
         })
         _append_jsonl(r.d / "metrics.jsonl", rec)
         msg = (f"round {k}/{opts.max_outer}: data RMS {rec['rms']:.4g} mm (max {rec['max']:.4g}), volume "
@@ -115,14 +118,16 @@ def fit_rounds(runs: Sequence[ActiveRun], callback: Callable[[int, dict], None] 
 
     # The runs' remaining rounds in one call from their checkpointed parameters (the original model stays
     # the reference of the volume and smoothing terms); each round is checkpointed in on_round, which stops a
-    # run at its own budget. A resumed run rebuilds what one call keeps between rounds (the preconditioner,
-    # the projections' seeds), so it ends where an uninterrupted one does to the inner solver's tolerance.
+    # run at its own budget. A resumed run starts from its checkpointed parameters and projection, and a fit
+    # keeps nothing else between rounds (it refactors at each round's start), so it ends where an
+    # uninterrupted one does.
     budget = max(opts.max_outer - len(runs[i].history) for i in act)
     out = fit_surfaces(
         ref, [runs[i].inp.points for i in act], dataclasses.replace(opts, max_outer=budget),
         normals=[runs[i].inp.normals for i in act], attachments=[runs[i].inp.attachments for i in act],
         landmarks=[runs[i].inp.landmarks for i in act], truth=[truths[i] for i in act], on_round=on_round,
-        initial=[runs[i].params for i in act], device=runs[act[0]].inp.device, dtype=runs[act[0]].inp.dtype,
+        initial=[runs[i].params for i in act], initial_projection=[runs[i].projection for i in act],
+        device=runs[act[0]].inp.device, dtype=runs[act[0]].inp.dtype,
         threads=runs[0].cfg.threads,
     )
     for b, (i, res) in enumerate(zip(act, out)):
