@@ -49,7 +49,15 @@ def overview_figure(mean_host, spread_field, group, pca: PCAResult, subjects: Ma
     fig = Figure(figsize=tuple(size), dpi=100)
     FigureCanvasAgg(fig)
     ax = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.1, 1.0, 1.3]})
-    a = ax[0]
+    _skin_panel(fig, ax[0], mean_host, spread_field, group, resolution, len(subjects))
+    _modes_panel(ax[1], pca, node_rms, pca_space)
+    _subjects_panel(ax[2], subjects, failed)
+    fig.tight_layout()
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+
+
+def _skin_panel(fig, a, mean_host, spread_field, group, resolution: int, n_subjects: int) -> None:
+    """(a) the mean skin coloured by the spread (a flat projection without pyvista)."""
     img = _skin_image(mean_host, spread_field, group, resolution)
     if img is not None:
         a.imshow(img)
@@ -67,8 +75,11 @@ def overview_figure(mean_host, spread_field, group, pca: PCAResult, subjects: Ma
         tp = a.tripcolor(xy[:, 0], xy[:, 1], s.triangles, val, cmap="magma", shading="gouraud")
         fig.colorbar(tp, ax=a, label="spread (mm)")
         a.set_aspect("equal")
-    a.set_title(f"mean model ({len(subjects)} subjects): skin by spread")
-    a = ax[1]
+    a.set_title(f"mean model ({n_subjects} subjects): skin by spread")
+
+
+def _modes_panel(a, pca: PCAResult, node_rms: Sequence[float] | None, pca_space: str) -> None:
+    """(b) the explained variance of each mode (bars, labelled with the node RMS at 1σ) and its cumulative sum."""
     if pca.n_modes:
         k = np.arange(1, pca.n_modes + 1)
         a.bar(k, 100 * pca.explained_variance_ratio, color="tab:blue", alpha=0.8, label="mode")
@@ -91,7 +102,11 @@ def overview_figure(mean_host, spread_field, group, pca: PCAResult, subjects: Ma
         title += "\n(labels: node RMS at 1σ)"
     a.set_title(title, fontsize=11)
     a.grid(alpha=0.3, axis="y")
-    a = ax[2]
+
+
+def _subjects_panel(a, subjects: Mapping[str, dict], failed: Mapping[str, dict]) -> None:
+    """(c) per subject the fit's final RMS (bars; initial RMS as markers) and the host's volume change (right
+    axis); the failed subjects in the title."""
     names = list(subjects)
     x = np.arange(len(names))
     rms = np.array([subjects[n].get("rms_final_mm", np.nan) for n in names], dtype=np.float64)
@@ -116,5 +131,3 @@ def overview_figure(mean_host, spread_field, group, pca: PCAResult, subjects: Ma
         title += f" (failed: {shown})"
     a.set_title(title)
     a.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))

@@ -75,7 +75,6 @@ _DESCRIPTIONS = {
 }
 
 
-
 def _recipe(k: int) -> tuple[str, tuple[str, ...]]:
     src, kinds = RECIPES[k % len(RECIPES)]
     if k >= len(RECIPES) and "rigid" not in kinds:
@@ -140,8 +139,8 @@ def make_subjects(
     sources: Sequence[str] | None = None,
     progress: bool = False,
 ) -> Path:
-    """Write ``n`` subjects (scans + landmarks) made from real geometry under known deformations (see the module
-    notes) into ``out_dir`` and return the manifest ``out_dir/subjects.csv``.
+    """Write ``n`` subjects (scans + landmarks) made from real geometry under known deformations (see
+    docs/population.md) into ``out_dir`` and return the manifest ``out_dir/subjects.csv``.
 
     Args:
         out_dir: the folder (created).
@@ -157,12 +156,23 @@ def make_subjects(
     Raises:
         FacemorphError: n < 1, an unknown id in ``corrupt``, an unknown source; the downloads' errors.
     """
-    from ..io.atomic import atomic_write_text, json_safe
-    from ..io.landmarks import write_landmarks
-    from ..io.scans import Scan, write_scan
-    from ..scan import vertex_normals
-
     n = int(n)
+    plan = _checked_plan(n, seed, max_points, corrupt, sources)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    records, frames, descriptions = [], {}, {}
+    for p in _progress(plan, "population", progress):
+        src = source_geometry(p["source"])
+        frame = face_frame(src.landmarks)
+        frames[p["source"]] = {"origin": frame["origin"].tolist(), "axes": frame["axes"].tolist()}
+        descriptions[p["source"]] = src.description
+        records.append(_write_subject(out, p, src, frame, max_points, corrupt))
+    return _write_provenance(out, n, seed, max_points, descriptions, frames, records)
+
+
+def _checked_plan(n: int, seed: int, max_points: int | None, corrupt: Sequence[str],
+                  sources: Sequence[str] | None) -> list[dict]:
+    """:func:`make_subjects`'s arguments checked, and its subjects: id, source, drawn deformations."""
     if n < 1:
         raise FacemorphError(f"make_subjects: n must be >= 1, got {n}")
     if max_points is not None and int(max_points) < 100:
@@ -183,51 +193,61 @@ def make_subjects(
     if bad:
         raise FacemorphError(f"make_subjects: corrupt names unknown subjects {', '.join(map(str, bad))}; ids are "
                              f"{ids[0]}..{ids[-1]}")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    records, frames, descriptions = [], {}, {}
-    for p in _progress(plan, "population", progress):
-        src = source_geometry(p["source"])
-        frame = face_frame(src.landmarks)
-        frames[p["source"]] = {"origin": frame["origin"].tolist(), "axes": frame["axes"].tolist()}
-        descriptions[p["source"]] = src.description
-        V = deform(src.vertices, frame, p["deformations"])
-        names = list(src.landmarks)
-        L = deform(np.stack([src.landmarks[k] for k in names]), frame, p["deformations"])
-        normals = vertex_normals(V, src.faces)
-        scan_kw = {"normals": normals, "colors": None if src.colors is None else np.array(src.colors)}
-        if max_points is not None and len(V) > int(max_points):
-            rng = np.random.default_rng(p["subsample_seed"])
-            keep = np.sort(rng.choice(len(V), int(max_points), replace=False))
-            scan = Scan(V[keep], normals=normals[keep], colors=None if src.colors is None else src.colors[keep])
-            kind = "points"
-        else:
-            scan = Scan(V, faces=src.faces, **scan_kw)
-            kind = "mesh"
-        scan_path, lm_path = out / f"{p['id']}.ply", out / f"{p['id']}.csv"
-        write_scan(scan, scan_path, binary=True)
-        write_landmarks({k: L[i] for i, k in enumerate(names)}, lm_path)
-        det = float(np.prod([deformation_determinant(d) for d in p["deformations"]]))
-        rec = {
-            "id": p["id"],
-            "scan": scan_path.name,
-            "landmarks": lm_path.name,
-            "source": p["source"],
-            "deformations": [{**d, "description": _DESCRIPTIONS[d["kind"]], "det": deformation_determinant(d)}
-                             for d in p["deformations"]],
-            "volume_preserving": all(d["kind"] in VOLUME_PRESERVING for d in p["deformations"]),
-            "volume_ratio": det,
-            "scan_kind": kind,
-            "points": int(scan.n_points),
-            "faces": int(len(scan.faces)) if scan.is_mesh else 0,
-            "subsample_seed": p["subsample_seed"] if kind == "points" else None,
-            "landmark_count": len(names),
-            "shared_landmarks": [k for k in names if k in FACE_MODEL_NAMES],
-            "corrupt": None,
-        }
-        if p["id"] in corrupt:
-            rec["corrupt"] = _truncate(scan_path)
-        records.append(rec)
+    return plan
+
+
+def _write_subject(out: Path, p: Mapping, src, frame: Mapping, max_points: int | None,
+                   corrupt: Sequence[str]) -> dict:
+    """Subject ``p``'s scan ``sNN.ply`` and landmarks ``sNN.csv`` (damaged when its id is in ``corrupt``);
+    its record in ``subjects.json``."""
+    from ..io.landmarks import write_landmarks
+    from ..io.scans import Scan, write_scan
+    from ..scan import vertex_normals
+
+    V = deform(src.vertices, frame, p["deformations"])
+    names = list(src.landmarks)
+    L = deform(np.stack([src.landmarks[k] for k in names]), frame, p["deformations"])
+    normals = vertex_normals(V, src.faces)
+    scan_kw = {"normals": normals, "colors": None if src.colors is None else np.array(src.colors)}
+    if max_points is not None and len(V) > int(max_points):
+        rng = np.random.default_rng(p["subsample_seed"])
+        keep = np.sort(rng.choice(len(V), int(max_points), replace=False))
+        scan = Scan(V[keep], normals=normals[keep], colors=None if src.colors is None else src.colors[keep])
+        kind = "points"
+    else:
+        scan = Scan(V, faces=src.faces, **scan_kw)
+        kind = "mesh"
+    scan_path, lm_path = out / f"{p['id']}.ply", out / f"{p['id']}.csv"
+    write_scan(scan, scan_path, binary=True)
+    write_landmarks({k: L[i] for i, k in enumerate(names)}, lm_path)
+    det = float(np.prod([deformation_determinant(d) for d in p["deformations"]]))
+    rec = {
+        "id": p["id"],
+        "scan": scan_path.name,
+        "landmarks": lm_path.name,
+        "source": p["source"],
+        "deformations": [{**d, "description": _DESCRIPTIONS[d["kind"]], "det": deformation_determinant(d)}
+                         for d in p["deformations"]],
+        "volume_preserving": all(d["kind"] in VOLUME_PRESERVING for d in p["deformations"]),
+        "volume_ratio": det,
+        "scan_kind": kind,
+        "points": int(scan.n_points),
+        "faces": int(len(scan.faces)) if scan.is_mesh else 0,
+        "subsample_seed": p["subsample_seed"] if kind == "points" else None,
+        "landmark_count": len(names),
+        "shared_landmarks": [k for k in names if k in FACE_MODEL_NAMES],
+        "corrupt": None,
+    }
+    if p["id"] in corrupt:
+        rec["corrupt"] = _truncate(scan_path)
+    return rec
+
+
+def _write_provenance(out: Path, n: int, seed: int, max_points: int | None, descriptions: dict, frames: dict,
+                      records: list[dict]) -> Path:
+    """``subjects.json`` (provenance), then the manifest ``subjects.csv``, which it returns."""
+    from ..io.atomic import atomic_write_text, json_safe
+
     meta = {
         "format": "facemorph-population-subjects",
         "version": 1,
@@ -251,4 +271,3 @@ def make_subjects(
     manifest = out / "subjects.csv"
     atomic_write_text(manifest, buf.getvalue())
     return manifest
-

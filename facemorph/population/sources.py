@@ -18,7 +18,6 @@ SOURCES = ("james", "mean_face", "fsaverage")
 
 FACE_MODEL_NAMES = MODEL_LANDMARKS  # the face model's own landmarks
 
-
 @dataclass(frozen=True)
 class _Source:
     vertices: np.ndarray
