@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from .figure import overview_figure
 from .frames import VOLUME_PRESERVING, deform, deformation_determinant, face_frame
-from .make import _draw as _draw  # noqa: F401 - the tests draw deformations as make_subjects does
 from .make import PARAMETER_RANGES, RECIPES, make_subjects
+from .make import _draw as _draw  # the tests draw deformations as make_subjects does
 from .manifest import ManifestEntry, read_manifest
 from .rundirs import check_correspondence, done_run_dirs, read_run_models
 from .sources import FACE_MODEL_NAMES, SOURCES, source_geometry
@@ -28,30 +28,29 @@ from .summary import summarize, summarize_batch
 _FACE_MODEL_NAMES = FACE_MODEL_NAMES  # the name it had before the split (the tests use it)
 
 __all__ = [
-    "RECIPES",
     "PARAMETER_RANGES",
+    "RECIPES",
     "SOURCES",
     "VOLUME_PRESERVING",
-    "make_subjects",
-    "read_manifest",
     "ManifestEntry",
-    "face_frame",
+    "PCAResult",
+    "PopulationError",
+    "check_correspondence",
     "deform",
     "deformation_determinant",
-    "source_geometry",
-    # population outputs
-    "PopulationError",
-    "parameter_matrix",
-    "population_mean",
+    "done_run_dirs",
+    "face_frame",
+    "make_subjects",
+    "mode_displacements",
     "node_positions",
     "node_spread",
+    "overview_figure",
+    "parameter_matrix",
     "pca_modes",
-    "mode_displacements",
-    "PCAResult",
+    "population_mean",
+    "read_manifest",
     "read_run_models",
-    "check_correspondence",
+    "source_geometry",
     "summarize",
     "summarize_batch",
-    "done_run_dirs",
-    "overview_figure",
 ]

@@ -107,7 +107,7 @@ def _truncate(path: Path) -> dict:
             fh.write(raw[:keep])
 
     atomic_write(path, write)
-    return {"kind": "truncated binary PLY", "bytes_kept": int(keep), "bytes_full": int(len(raw))}
+    return {"kind": "truncated binary PLY", "bytes_kept": int(keep), "bytes_full": len(raw)}
 
 
 def _progress(items: Sequence, desc: str, on: bool):
@@ -232,7 +232,7 @@ def _write_subject(out: Path, p: Mapping, src, frame: Mapping, max_points: int |
         "volume_ratio": det,
         "scan_kind": kind,
         "points": int(scan.n_points),
-        "faces": int(len(scan.faces)) if scan.is_mesh else 0,
+        "faces": len(scan.faces) if scan.is_mesh else 0,
         "subsample_seed": p["subsample_seed"] if kind == "points" else None,
         "landmark_count": len(names),
         "shared_landmarks": [k for k in names if k in FACE_MODEL_NAMES],

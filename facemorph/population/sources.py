@@ -46,7 +46,7 @@ def _landmark_names(lms: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def source_geometry(name: str) -> _Source:
     """The (cached, read-only) triangle mesh ``vertices (V, 3)`` mm, ``faces (F, 3)``, ``colors`` or None,
     ``landmarks`` (face-model names where shared) and a description of a source (:data:`SOURCES`).

@@ -96,7 +96,7 @@ class PCAResult:
 
     @property
     def n_modes(self) -> int:
-        return int(len(self.singular_values))
+        return len(self.singular_values)
 
     def shape(self, k: int, c: float) -> np.ndarray:
         """The parameter vector ``mean + c σ_k v_k`` (k from 0)."""
