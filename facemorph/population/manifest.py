@@ -1,4 +1,9 @@
-"""The subjects manifest as ``make_subjects`` writes it, read back: ``id,scan,landmarks``."""
+"""The subjects manifest as ``make_subjects`` writes it, read back: ``id,scan,landmarks``.
+
+Not the batch's reader (:func:`facemorph.batch.read_manifest`, which ``facemorph batch`` uses): the two agree on
+what ``make_subjects`` writes but not on edge cases or errors (tests/test_population.py pins where), so this one
+is not yet an alias of that one; nothing in the package calls it.
+"""
 
 from __future__ import annotations
 
