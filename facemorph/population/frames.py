@@ -14,7 +14,7 @@ VOLUME_PRESERVING = ("sag", "bulge", "stretch", "rigid")
 
 
 def face_frame(landmarks: Mapping[str, object]) -> dict:
-    """The face frame of named landmarks (canonical names, aliases or iBUG-68 ``lmNN``; see the module notes):
+    """The face frame of named landmarks (canonical names, aliases or iBUG-68 ``lmNN``; see docs/population.md):
     ``{"origin": (3,), "axes": (3, 3)}`` with rows u (subject's left), v (up), w (forward), right-handed.
 
     Raises:
