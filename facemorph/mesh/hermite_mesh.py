@@ -1,88 +1,22 @@
-"""Cubic Hermite (and multilinear) meshes as batched tensors.
-
-A :class:`HermiteMesh` is nodal parameters ``u`` of shape ``(..., P, 3)`` (any leading batch shape, e.g.
-subjects) plus a topology shared by the batch. The topology's centre is the *element DOF map*
-(``DESIGN.md`` §3): element-local DOFs are a linear map of the global parameters,
-
-    X_e[l] = Σ_j dof_coef[e, l, j] · u[dof_index[e, l, j]],
-
-stored padded to ``J`` terms per row (``J`` is 1 for plain node sharing, more for general maps such as
-``d/ds1+d/ds2``; unused terms have coefficient 0). Node sharing, derivative versions, labels mapped to zero,
-general maps and scale factors are all just entries of this one map.
-
-This module imports torch and numpy only.
-"""
+"""The :class:`HermiteMesh` class: batched nodal parameters and a shared topology (docs/design.md, "Mesh core")."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Iterable, NamedTuple, Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from . import hermite
-from .errors import InvertedElementError, MeshError
+from .. import hermite
+from ..errors import InvertedElementError, MeshError
+from . import faces as _faces
+from . import matrices as _matrices
+from . import state as _state
+from .measure import gauss_basis, gauss_dx_dxi, measure
+from .parts import FIRST, InvertedReport, Marker, MeshGroup, Tessellation
 
-__all__ = ["MeshGroup", "Marker", "HermiteMesh", "FACE_NAMES", "face_xi", "InvertedReport", "det3", "gauss_dx_dxi"]
-
-#: Hex faces in the order of an element's ``Faces:`` list in EX files (1-based).
-FACE_NAMES = {1: "xi1=0", 2: "xi1=1", 3: "xi2=0", 4: "xi2=1", 5: "xi3=0", 6: "xi3=1"}
-
-_FIRST = {1: [(1,)], 2: [(1, 0), (0, 1)], 3: [(1, 0, 0), (0, 1, 0), (0, 0, 1)]}
-
-
-@dataclass
-class MeshGroup:
-    """A named group: element indices, faces as ``(element index, face number 1..6)`` rows, node indices.
-
-    Indices are positions in the mesh's arrays (not EX identifiers). For a 2-D (surface) mesh a face row is
-    ``(element index, 0)``: the element itself.
-    """
-
-    elements: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
-    nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-
-    def __post_init__(self) -> None:
-        self.elements = np.unique(np.asarray(self.elements, dtype=np.int64).reshape(-1))
-        faces = np.asarray(self.faces, dtype=np.int64).reshape(-1, 2)
-        self.faces = np.unique(faces, axis=0) if len(faces) else faces
-        self.nodes = np.unique(np.asarray(self.nodes, dtype=np.int64).reshape(-1))
-
-    def sizes(self) -> dict[str, int]:
-        return {"elements": int(len(self.elements)), "faces": int(len(self.faces)), "nodes": int(len(self.nodes))}
-
-
-@dataclass
-class Marker:
-    """A named material point: element index and ξ (``(dim,)``)."""
-
-    name: str
-    element: int
-    xi: np.ndarray
-
-
-class InvertedReport(NamedTuple):
-    """Result of :meth:`HermiteMesh.inverted_elements`."""
-
-    elements: np.ndarray  # indices of elements with det J <= 0 at a sample point
-    element_ids: np.ndarray  # their EX identifiers
-    min_jacobian: np.ndarray  # (E,) minimum sampled det J per element
-
-
-def face_xi(face: int, uv: Tensor) -> Tensor:
-    """Map face coordinates ``uv`` ``(..., 2)`` of hex face ``face`` (1..6) to element ξ ``(..., 3)``.
-
-    The two free directions keep their order (e.g. face 3, ξ₂ = 0, has ``(u, v) = (ξ₁, ξ₃)``).
-    """
-    if face not in FACE_NAMES:
-        raise ValueError(f"face number must be 1..6, got {face}")
-    d, v = divmod(face - 1, 2)
-    cols = [uv[..., 0], uv[..., 1]]
-    cols.insert(d, torch.full_like(uv[..., 0], float(v)))
-    return torch.stack(cols, dim=-1)
+__all__ = ["HermiteMesh"]
 
 
 def _as_long(x, device) -> Tensor:
@@ -214,7 +148,7 @@ class HermiteMesh:
 
     @property
     def n_nodes(self) -> int:
-        return int(len(self.node_ids))
+        return len(self.node_ids)
 
     @property
     def n_params(self) -> int:
@@ -236,7 +170,7 @@ class HermiteMesh:
         """The EX basis description, e.g. ``c.Hermite*c.Hermite*c.Hermite``."""
         return "*".join(hermite.BASIS_KINDS[k] for k in self.basis)
 
-    def with_params(self, params: Tensor) -> "HermiteMesh":
+    def with_params(self, params: Tensor) -> HermiteMesh:
         """Same topology, new parameters ``(..., P, 3)`` (cheap: topology arrays are shared, not copied)."""
         if params.shape[-2:] != (self.n_params, 3):
             raise MeshError(f"params must have shape (..., {self.n_params}, 3), got {tuple(params.shape)}")
@@ -250,7 +184,7 @@ class HermiteMesh:
         new.markers = list(self.markers)
         return new
 
-    def to(self, *args, **kwargs) -> "HermiteMesh":
+    def to(self, *args, **kwargs) -> HermiteMesh:
         """The mesh on another device and/or in another floating dtype, in every form
         :meth:`torch.Tensor.to` takes: ``mesh.to("cuda")``, ``mesh.to(torch.float32)``,
         ``mesh.to("cpu", torch.float64)``, ``mesh.to(device=..., dtype=...)``, ``mesh.to(other_tensor)``.
@@ -259,7 +193,7 @@ class HermiteMesh:
             FacemorphError: CUDA (or another device) asked for where it is not available, or a dtype that is not
                 floating point.
         """
-        from .errors import FacemorphError
+        from ..errors import FacemorphError
 
         probe = torch.empty(0, dtype=self.dtype)  # Tensor.to's parsing, on an empty CPU tensor
         dev = kwargs.get("device")
@@ -284,26 +218,26 @@ class HermiteMesh:
             raise FacemorphError(f"mesh.to: the parameters must stay floating point, got {target.dtype}")
         return self.with_params(self.params.to(device=dev if dev is not None else self.device, dtype=target.dtype))
 
-    def float(self) -> "HermiteMesh":
+    def float(self) -> HermiteMesh:
         """The mesh in float32 (same device)."""
         return self.to(torch.float32)
 
-    def double(self) -> "HermiteMesh":
+    def double(self) -> HermiteMesh:
         """The mesh in float64 (same device)."""
         return self.to(torch.float64)
 
-    def cpu(self) -> "HermiteMesh":
+    def cpu(self) -> HermiteMesh:
         return self.to("cpu")
 
-    def cuda(self, device: int | str | None = None) -> "HermiteMesh":
+    def cuda(self, device: int | str | None = None) -> HermiteMesh:
         """The mesh on a CUDA device (a clear :class:`FacemorphError` where there is none)."""
         return self.to("cuda" if device is None else (f"cuda:{device}" if isinstance(device, int) else device))
 
-    def detach(self) -> "HermiteMesh":
+    def detach(self) -> HermiteMesh:
         """The same mesh with parameters detached from any autograd graph (shared storage)."""
         return self.with_params(self.params.detach())
 
-    def clone(self) -> "HermiteMesh":
+    def clone(self) -> HermiteMesh:
         """An independent copy: parameters cloned, groups and markers copied."""
         new = self.with_params(self.params.clone())
         new.groups = {k: MeshGroup(g.elements.copy(), g.faces.copy(), g.nodes.copy()) for k, g in self.groups.items()}
@@ -313,43 +247,19 @@ class HermiteMesh:
     def state_dict(self) -> dict:
         """Everything the mesh is, as tensors, strings and numbers only: what ``torch.save`` stores and
         ``torch.load(..., weights_only=True)`` reads back (:meth:`from_state_dict`)."""
-        t = lambda a: torch.as_tensor(np.asarray(a))  # noqa: E731
-        return {
-            "version": 1,
-            "params": self.params.detach(),
-            "basis": list(self.basis),
-            "dof_index": self.dof_index,
-            "dof_coef": self.dof_coef,
-            "element_nodes": t(self.element_nodes),
-            "node_ids": t(self.node_ids),
-            "param_node": t(self.param_node),
-            "param_label": t(self.param_label),
-            "param_version": t(self.param_version),
-            "element_ids": t(self.element_ids),
-            "groups": {k: {"elements": t(g.elements), "faces": t(g.faces), "nodes": t(g.nodes)}
-                       for k, g in self.groups.items()},
-            "markers": [{"name": m.name, "element": int(m.element), "xi": t(m.xi)} for m in self.markers],
-            "datapoints": None if self.datapoints is None else t(self.datapoints),
-            "datapoint_ids": None if self.datapoint_ids is None else t(self.datapoint_ids),
-        }
+        return _state.state_dict(self)
 
     @classmethod
-    def from_state_dict(cls, state: dict) -> "HermiteMesh":
+    def from_state_dict(cls, state: dict) -> HermiteMesh:
         """The mesh of :meth:`state_dict`."""
-        n = lambda a: None if a is None else a.cpu().numpy()  # noqa: E731
-        groups = {k: MeshGroup(n(g["elements"]), n(g["faces"]), n(g["nodes"])) for k, g in state["groups"].items()}
-        markers = [Marker(m["name"], int(m["element"]), n(m["xi"])) for m in state["markers"]]
-        return cls(state["params"], tuple(state["basis"]), state["dof_index"], state["dof_coef"],
-                   n(state["element_nodes"]), n(state["node_ids"]), n(state["param_node"]), n(state["param_label"]),
-                   n(state["param_version"]), n(state["element_ids"]), groups, markers, n(state["datapoints"]),
-                   n(state["datapoint_ids"]))
+        return _state.from_state_dict(cls, state)
 
     def __reduce_ex__(self, protocol):
         # Pickled (torch.save) as its state dict and a registered safe rebuild function, so that
         # torch.load(..., weights_only=True), torch's default, reads it back.
         return (_mesh_from_state, (self.state_dict(),))
 
-    def same_topology(self, other: "HermiteMesh") -> bool:
+    def same_topology(self, other: HermiteMesh) -> bool:
         """Whether ``other`` has the same basis, element DOF map and element nodes."""
         return (
             self.basis == other.basis
@@ -360,7 +270,7 @@ class HermiteMesh:
             and np.array_equal(self.element_nodes, other.element_nodes)
         )
 
-    def check_same_topology(self, other: "HermiteMesh", what: str = "meshes") -> None:
+    def check_same_topology(self, other: HermiteMesh, what: str = "meshes") -> None:
         """Raise :class:`MeshError` unless ``other`` has the same topology."""
         if not self.same_topology(other):
             raise MeshError(
@@ -420,14 +330,7 @@ class HermiteMesh:
 
     def dof_matrix(self) -> Tensor:
         """The element DOF map as one sparse COO matrix ``(E*L, P)``: ``X_e.reshape(-1, 3) = M @ u``."""
-        E, L, J = self.dof_index.shape
-        rows = torch.arange(E * L, device=self.device).repeat_interleave(J)
-        cols = self.dof_index.reshape(-1)
-        vals = self.dof_coef.reshape(-1)
-        keep = vals != 0
-        return torch.sparse_coo_tensor(
-            torch.stack([rows[keep], cols[keep]]), vals[keep], (E * L, self.n_params), check_invariants=False
-        ).coalesce()
+        return _matrices.dof_matrix(self)
 
     def basis_matrix(
         self,
@@ -448,31 +351,7 @@ class HermiteMesh:
             sparse ``(N * M, P)``; ``A @ params`` (params ``(P, 3)``) equals ``evaluate(...).reshape(-1, 3)``.
             Build it once for fixed points (projections, Gauss points) and reuse it.
         """
-        elements, xi = self.check_points(elements, xi)
-        if elements.dim() != 1:
-            raise MeshError("basis_matrix takes shared points (N,); build one per subject for batched points")
-        derivs = [(0,) * self.dim] if derivs is None else [tuple(a) for a in derivs]
-        M, L, J = len(derivs), self.n_local, self.dof_index.shape[-1]
-        rows_all, cols_all, vals_all = [], [], []
-        for s in range(0, len(elements), chunk):
-            e = elements[s : s + chunk]
-            n = len(e)
-            B = hermite.tensor_basis(self.basis, xi[s : s + chunk], derivs)  # (n, M, L)
-            vals = B[..., None] * self.dof_coef[e][:, None]  # (n, M, L, J)
-            cols = self.dof_index[e][:, None].expand(n, M, L, J)
-            rows = (torch.arange(n * M, device=self.device) + s * M).reshape(n, M, 1, 1).expand(n, M, L, J)
-            keep = vals != 0
-            rows_all.append(rows[keep])
-            cols_all.append(cols[keep])
-            vals_all.append(vals[keep])
-        N = len(elements)
-        A = torch.sparse_coo_tensor(
-            torch.stack([torch.cat(rows_all), torch.cat(cols_all)]) if rows_all else torch.zeros(2, 0, dtype=torch.long),
-            torch.cat(vals_all) if vals_all else torch.zeros(0, dtype=self.dtype),
-            (N * M, self.n_params),
-            check_invariants=False,
-        ).coalesce()
-        return A.to_sparse_csr() if layout == torch.sparse_csr else A
+        return _matrices.basis_matrix(self, elements, xi, derivs, layout, chunk)
 
     # ------------------------------------------------------------------ evaluation
     def check_points(self, elements: Tensor, xi: Tensor) -> tuple[Tensor, Tensor]:
@@ -552,13 +431,13 @@ class HermiteMesh:
 
     def dx_dxi(self, elements: Tensor, xi: Tensor, params: Tensor | None = None) -> Tensor:
         """∂x/∂ξ as ``(..., N, 3, dim)`` (column i is ∂x/∂ξ_i)."""
-        return self.evaluate(elements, xi, _FIRST[self.dim], params=params).transpose(-1, -2)
+        return self.evaluate(elements, xi, FIRST[self.dim], params=params).transpose(-1, -2)
 
     def jacobian(self, elements: Tensor, xi: Tensor, params: Tensor | None = None) -> Tensor:
         """det(∂x/∂ξ) ``(..., N)`` for a volume mesh (for a surface mesh: the area element ‖x,₁ × x,₂‖)."""
-        return _measure(self.dx_dxi(elements, xi, params))
+        return measure(self.dx_dxi(elements, xi, params))
 
-    def deformation_gradient(self, reference: "HermiteMesh", elements: Tensor, xi: Tensor) -> Tensor:
+    def deformation_gradient(self, reference: HermiteMesh, elements: Tensor, xi: Tensor) -> Tensor:
         """F = (∂x/∂ξ)(∂X/∂ξ)⁻¹ ``(..., N, 3, 3)`` of this mesh against ``reference`` (same topology)."""
         if self.dim != 3:
             raise MeshError("the deformation gradient needs a volume (3-D) mesh")
@@ -571,7 +450,7 @@ class HermiteMesh:
     def gauss_first(self, order: int, dofs: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """First-derivative basis ``(G, d, L)`` at the ``order``-point Gauss points (its ``dofs`` columns only,
         if given) and the weights ``(G,)``: built once per basis, order, dtype and device."""
-        dB, w = _gauss_basis(self.basis, order, self.dtype, str(self.device))
+        dB, w = gauss_basis(self.basis, order, self.dtype, str(self.device))
         return (dB if dofs is None else dB.index_select(-1, dofs)), w
 
     def element_volumes(self, order: int = 5, params: Tensor | None = None) -> Tensor:
@@ -580,7 +459,7 @@ class HermiteMesh:
         For a surface mesh this is the element area.
         """
         dB, w = self.gauss_first(order)  # (G, d, L), (G,)
-        return (_measure(gauss_dx_dxi(dB, self.element_dofs(params))) * w).sum(-1)
+        return (measure(gauss_dx_dxi(dB, self.element_dofs(params))) * w).sum(-1)
 
     def volume(self, order: int = 5, params: Tensor | None = None) -> Tensor:
         """Total volume ``(...)`` in mm³ (area in mm² for a surface mesh)."""
@@ -604,9 +483,9 @@ class HermiteMesh:
         """
         xi = self.sample_grid(n)
         G = xi.shape[0]
-        dB = hermite.tensor_basis(self.basis, xi, _FIRST[self.dim])  # (G, d, L)
+        dB = hermite.tensor_basis(self.basis, xi, FIRST[self.dim])  # (G, d, L)
         X = self.element_dofs(params)
-        return _measure(gauss_dx_dxi(dB, X)).amin(-1) if G else X.new_zeros(X.shape[:-2])
+        return measure(gauss_dx_dxi(dB, X)).amin(-1) if G else X.new_zeros(X.shape[:-2])
 
     def inverted_elements(self, n: int = 6, params: Tensor | None = None) -> InvertedReport:
         """Elements with det J <= 0 at any of ``n**3`` sample points (any subject of a batch)."""
@@ -640,100 +519,27 @@ class HermiteMesh:
         Faces are matched by their corner nodes; faces collapsed to an edge or a point (fewer than three
         distinct corner nodes) are never external.
         """
-        if self.dim == 2:
-            return np.stack([np.arange(self.n_elements), np.zeros(self.n_elements, np.int64)], 1)
-        if self.dim != 3:
-            raise MeshError("external faces need a 2-D or 3-D mesh")
-        keys: dict[tuple, list] = {}
-        for f in range(1, 7):
-            corners = self.element_nodes[:, self.face_nodes(f)]
-            for e in range(self.n_elements):
-                c = corners[e]
-                if len(set(c.tolist())) < 3:
-                    continue
-                keys.setdefault(tuple(sorted(c.tolist())), []).append((e, f))
-        ext = [v[0] for v in keys.values() if len(v) == 1]
-        ext.sort()
-        return np.array(ext, dtype=np.int64).reshape(-1, 2)
+        return _faces.external_faces(self)
 
     def faces_of(self, group: str | None = None) -> np.ndarray:
         """Faces of a named group, or the external faces when ``group`` is None."""
-        if group is None:
-            return self.external_faces()
-        if group not in self.groups:
-            raise MeshError(f"no group {group!r}; groups are {sorted(self.groups)}")
-        faces = self.groups[group].faces
-        if len(faces) == 0 and self.dim == 2 and len(self.groups[group].elements):
-            els = self.groups[group].elements
-            faces = np.stack([els, np.zeros_like(els)], 1)
-        if len(faces) == 0:
-            raise MeshError(f"group {group!r} has no faces")
-        return faces
+        return _faces.faces_of(self, group)
 
     def face_points(self, faces: np.ndarray, uv: Tensor) -> tuple[Tensor, Tensor]:
         """Element indices ``(F*n,)`` and ξ ``(F*n, dim)`` of face coordinates ``uv`` ``(n, 2)`` on each face."""
-        faces = np.asarray(faces, dtype=np.int64).reshape(-1, 2)
-        uv = torch.as_tensor(uv, dtype=self.dtype, device=self.device)
-        n = uv.shape[0]
-        if self.dim == 2:
-            xi = uv.expand(len(faces), n, 2)
-        else:
-            xi_by_face = torch.stack([face_xi(f, uv) for f in range(1, 7)])  # (6, n, 3)
-            xi = xi_by_face[torch.as_tensor(faces[:, 1] - 1, device=self.device)]
-        el = torch.as_tensor(faces[:, 0], device=self.device).repeat_interleave(n)
-        return el, xi.reshape(-1, self.dim)
+        return _faces.face_points(self, faces, uv)
 
-    def tessellate(self, group: str | None = None, resolution: int = 4, faces: np.ndarray | None = None) -> "Tessellation":
+    def tessellate(self, group: str | None = None, resolution: int = 4, faces: np.ndarray | None = None) -> Tessellation:
         """Triangulate faces (a group's, the given ones, or the external faces) on a ``resolution`` grid.
 
         Returns a :class:`Tessellation`: vertices ``(..., V, 3)``, triangles ``(T, 3)``, and for every vertex
         its element index, face number and ξ. Vertices are per face (not merged across faces).
         """
-        faces = self.faces_of(group) if faces is None else np.asarray(faces, np.int64).reshape(-1, 2)
-        r = int(resolution)
-        if r < 1:
-            raise ValueError("resolution must be >= 1")
-        t = torch.linspace(0, 1, r + 1, dtype=self.dtype, device=self.device)
-        gu, gv = torch.meshgrid(t, t, indexing="xy")  # u fastest
-        uv = torch.stack([gu.reshape(-1), gv.reshape(-1)], -1)
-        el, xi = self.face_points(faces, uv)
-        verts = self.evaluate(el, xi)
-        q = np.arange((r + 1) ** 2).reshape(r + 1, r + 1)  # [v, u]
-        a, b, c, d = q[:-1, :-1].ravel(), q[:-1, 1:].ravel(), q[1:, :-1].ravel(), q[1:, 1:].ravel()
-        tri1 = np.stack([np.stack([a, b, d], 1), np.stack([a, d, c], 1)], 1).reshape(-1, 3)
-        tris = (tri1[None] + (np.arange(len(faces)) * (r + 1) ** 2)[:, None, None]).reshape(-1, 3)
-        # Orient triangles outward: (u, v) order is right-handed outward for faces 2, 3, 6 (and 2-D elements).
-        flip = np.isin(faces[:, 1], [1, 4, 5])
-        tf = tris.reshape(len(faces), -1, 3)
-        tf[flip] = tf[flip][..., [0, 2, 1]]
-        return Tessellation(verts, tf.reshape(-1, 3), el, torch.as_tensor(faces[:, 1]).repeat_interleave(len(uv)), xi)
+        return _faces.tessellate(self, group, resolution, faces)
 
     def describe(self) -> dict:
         """A summary dictionary (what ``facemorph info --json`` prints)."""
-        with torch.no_grad():
-            p = self.params.reshape(-1, self.n_params, 3)[0]
-            m = self.with_params(p)
-            vol = float(m.volume()) if self.n_elements else 0.0
-            minj = float(m.min_jacobians().min()) if self.n_elements else float("nan")
-            # Bounding box of the geometry: sampled on the element grid (nodes alone miss bulging faces).
-            xi = m.sample_grid(4, include_boundary=True)
-            el = torch.arange(self.n_elements, device=self.device).repeat_interleave(len(xi))
-            pts = m.evaluate(el, xi.repeat(self.n_elements, 1)) if self.n_elements else p[:0]
-            bbox = [pts.amin(0).tolist(), pts.amax(0).tolist()] if len(pts) else [[0, 0, 0], [0, 0, 0]]
-        return {
-            "elements": self.n_elements,
-            "nodes": self.n_nodes,
-            "parameters": self.n_params,
-            "dimension": self.dim,
-            "basis": self.basis_name(),
-            "groups": {k: g.sizes() for k, g in sorted(self.groups.items())},
-            "markers": len(self.markers),
-            "datapoints": 0 if self.datapoints is None else len(self.datapoints),
-            "measure": "volume" if self.dim == 3 else "area",
-            "volume": vol,
-            "min_jacobian": minj,
-            "bbox": bbox,
-        }
+        return _state.describe(self)
 
     def __repr__(self) -> str:
         return (
@@ -742,60 +548,12 @@ class HermiteMesh:
         )
 
 
-def _mesh_from_state(state: dict) -> "HermiteMesh":
+def _mesh_from_state(state: dict) -> HermiteMesh:
     """Unpickling hook of :class:`HermiteMesh` (a safe global for ``torch.load(weights_only=True)``)."""
     return HermiteMesh.from_state_dict(state)
 
 
+# Pickled under the name it had before mesh.py became a package, so that checkpoints written before and after
+# read back alike (torch.load(weights_only=True) allows it by that name; facemorph.mesh re-exports it).
+_mesh_from_state.__module__ = "facemorph.mesh"
 torch.serialization.add_safe_globals([_mesh_from_state])
-
-
-class Tessellation(NamedTuple):
-    """Triangulated faces: per-vertex material coordinates kept for data transfer and projection seeds."""
-
-    vertices: Tensor  # (..., V, 3)
-    triangles: np.ndarray  # (T, 3)
-    elements: Tensor  # (V,)
-    faces: Tensor  # (V,)
-    xi: Tensor  # (V, dim)
-
-
-def det3(A: Tensor) -> Tensor:
-    """det of ``(..., 3, 3)`` as (col₀ × col₁) · col₂: far faster than LU for many tiny matrices, and its
-    backward avoids the full-size zero tensors that element-wise indexing would create."""
-    c0, c1, c2 = A.unbind(-1)
-    return (torch.linalg.cross(c0, c1, dim=-1) * c2).sum(-1)
-
-
-def gauss_dx_dxi(dB: Tensor, X: Tensor) -> Tensor:
-    """∂x/∂ξ ``(..., E, G, 3, d)`` at fixed points of every element from their first-derivative basis
-    ``dB`` ``(G, d, L)`` and element DOFs ``X`` ``(..., E, L, 3)``: one broadcast matmul."""
-    G, d, L = dB.shape
-    batch, E = X.shape[:-3], X.shape[-3]
-    # A single GEMM (G·d × L) @ (L × batch·E·3) rather than a broadcast bmm over elements.
-    Xt = X.movedim(-2, 0).reshape(L, -1)
-    out = (dB.reshape(G * d, L) @ Xt).reshape(G, d, -1, E, 3)
-    return out.permute(2, 3, 0, 4, 1).reshape(*batch, E, G, 3, d)
-
-
-def _measure(J: Tensor) -> Tensor:
-    """det of ``(..., 3, 3)``; area element of ``(..., 3, 2)``; length of ``(..., 3, 1)``."""
-    d = J.shape[-1]
-    if d == 3:
-        return det3(J)
-    if d == 2:
-        return torch.linalg.cross(J[..., 0], J[..., 1], dim=-1).norm(dim=-1)
-    return J[..., 0].norm(dim=-1)
-
-
-_GAUSS_BASIS: dict[tuple, tuple[Tensor, Tensor]] = {}
-
-
-def _gauss_basis(basis: tuple[str, ...], order: int, dtype: torch.dtype, device: str) -> tuple[Tensor, Tensor]:
-    """First-derivative basis ``(G, d, L)`` and weights ``(G,)`` at the Gauss points, built once (a plain dict,
-    not ``functools.lru_cache``, which torch.compile cannot trace through)."""
-    key = (basis, order, dtype, device)
-    if key not in _GAUSS_BASIS:
-        pts, w = hermite.gauss_rule(len(basis), order, dtype, device)
-        _GAUSS_BASIS[key] = (hermite.tensor_basis(basis, pts, _FIRST[len(basis)]), w)
-    return _GAUSS_BASIS[key]
