@@ -12,7 +12,7 @@ from ..mesh import HermiteMesh
 from .landmarks import Landmarks
 from .options import FitError, FitOptions, FitResult
 from .problem import free_rows
-from .rounds import _fit_surfaces
+from .rounds import FitRounds
 
 
 # ---------------------------------------------------------------------------------------------- drivers
@@ -157,8 +157,13 @@ def fit_surfaces(
                 _cb(b, rec)
     try:
         with limited(resolve(threads, n_unknowns)):
-            return _fit_surfaces(mesh, points, opts, weights, normals, attachments, landmarks, truth, callback,
-                                 initial, device, dtype, on_round, initial_projection)
+            rounds = FitRounds(mesh, points, opts, weights=weights, normals=normals, attachments=attachments,
+                               landmarks=landmarks, truth=truth, callback=callback, initial=initial, device=device,
+                               dtype=dtype, on_round=on_round, initial_projection=initial_projection)
+            for _ in range(opts.max_outer):
+                if rounds.step():
+                    break
+            return rounds.results()
     finally:
         if bar is not None:
             bar.close()

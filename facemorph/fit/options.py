@@ -138,3 +138,19 @@ class FitResult:
 
     def summary(self) -> dict:
         return dict(self.metrics)
+
+
+def stop_reason(predicted_decrease: float, rms: float, rms_change: float, opts: FitOptions) -> str | None:
+    """The ICP stopping rule (:data:`STOP_REASONS`) for a round: ``"decrease"`` when the predicted remaining
+    decrease (relative to the objective) is at most ``opts.decrease_tol``, ``"noise"`` when the data RMS (mm)
+    has reached ``opts.noise``, ``"rms_change"`` when the data RMS changed by at most ``opts.tol``
+    (relative); None while the fit goes on. Tested in that order. The fit's rounds apply it
+    (:class:`~facemorph.fit.rounds.FitRounds`) and so does a run judging a stored round
+    (``facemorph.run.rounds.converged_under``)."""
+    if predicted_decrease <= opts.decrease_tol:
+        return "decrease"
+    if opts.noise is not None and rms <= opts.noise:
+        return "noise"
+    if rms_change <= opts.tol:
+        return "rms_change"
+    return None
