@@ -9,6 +9,7 @@ printing part.
 
 from __future__ import annotations
 
+from ..fit import stop_reason  # the fit's stopping rule, re-exported where runs had it
 from .cli import cli_fit, round_line
 from .directory import CHECKPOINT_VERSION, checkpoint_round
 from .drivers import run, run_many
@@ -16,7 +17,6 @@ from .inputs import Inputs, Truth, prepare
 from .log import LoggerTakeover
 from .metrics import RunResult, landmark_markdown, package_versions, table_markdown
 from .model import shell_face_model
-from .rounds import stop_reason
 
 __all__ = [
     "CHECKPOINT_VERSION",

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..fit import FitError, FitOptions, fit_surfaces
+from ..fit import FitError, FitOptions, fit_surfaces, stop_reason
 from ..io.atomic import json_safe
 from ..mesh import HermiteMesh
 from ..runconfig import RunConfig
@@ -145,19 +145,3 @@ def converged_under(rec: Mapping, opts: FitOptions, stored: bool) -> bool:
     if stored and rec.get("stop_reason") not in (None, "decrease", "rms_change", "noise"):
         return stored
     return stop_reason(rec["predicted_decrease"], rec["rms"], rec["rms_change"], opts) is not None
-
-
-def stop_reason(predicted_decrease: float, rms: float, rms_change: float, opts: FitOptions) -> str | None:
-    """The ICP stopping rule (:data:`facemorph.fit.STOP_REASONS`) for a round: ``"decrease"`` when the predicted
-    remaining decrease (relative to the objective) is at most ``opts.decrease_tol``, ``"noise"`` when the data
-    RMS (mm) has reached ``opts.noise``, ``"rms_change"`` when the data RMS changed by at most ``opts.tol``
-    (relative); None while the fit goes on. Tested in that order, as :func:`facemorph.fit.fit_surfaces` does."""
-    # fit_surfaces' outer loop states the same rule inline. Its home is facemorph.fit (fit may not import the run
-    # package, which imports fit): it should move there, fit_surfaces call it, and this name re-export it.
-    if predicted_decrease <= opts.decrease_tol:
-        return "decrease"
-    if opts.noise is not None and rms <= opts.noise:
-        return "noise"
-    if rms_change <= opts.tol:
-        return "rms_change"
-    return None
