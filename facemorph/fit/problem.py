@@ -222,20 +222,7 @@ def _prepare(mesh, points, opts, weights, normals, attachments, initial, device,
     weights, normals, attachments, initial = (per(weights, "weights"), per(normals, "normals"),
                                               per(attachments, "attachments"), per(initial, "initial"))
     dev = ref.device
-    pts_l = []
-    for b, pb in enumerate(points):
-        pb = torch.as_tensor(pb, dtype=dtype, device=dev)
-        who = f"subject {b}: " if B > 1 else ""
-        if pb.dim() != 2 or pb.shape[1] != 3 or pb.shape[0] == 0:
-            raise MeshError(f"{who}points must have shape (N, 3) with N > 0, got {tuple(pb.shape)}")
-        if not bool(torch.isfinite(pb).all()):
-            bad = torch.nonzero(~torch.isfinite(pb).all(-1)).reshape(-1)
-            raise MeshError(f"{who}{len(bad)} data point(s) are not finite (NaN/inf), first indices {bad[:10].tolist()}")
-        if weights[b] is not None:
-            wb = torch.as_tensor(weights[b], dtype=dtype)
-            if wb.shape != (len(pb),) or not bool(torch.isfinite(wb).all()) or bool((wb < 0).any()):
-                raise MeshError(f"{who}weights must be {len(pb)} finite values >= 0")
-        pts_l.append(pb)
+    pts_l = _checked_points(points, weights, dtype, dev)
     n_pts = [len(pb) for pb in pts_l]
     N = max(n_pts)
     from ..resources import check_memory, fit_memory
@@ -256,21 +243,60 @@ def _prepare(mesh, points, opts, weights, normals, attachments, initial, device,
     free = torch.as_tensor(free_rows(ref, opts.fixed), device=dev)
     if len(free) == 0:
         raise MeshError("every parameter is held fixed: nothing to fit")
-    u_start = u0.expand(B, *u0.shape).clone()
-    for b, init in enumerate(initial):
-        if init is None:
-            continue
-        init = torch.as_tensor(init, dtype=dtype, device=dev).detach()
-        if init.shape != u0.shape or not bool(torch.isfinite(init).all()):
-            raise MeshError(f"initial parameters must be finite with shape {tuple(u0.shape)}, got {tuple(init.shape)}")
-        u_start[b] = u0.index_copy(0, free, init[free])
-        ref.with_params(u_start[b]).check_inverted(opts.check_samples)
+    u_start = _start(ref, u0, free, initial, opts)
     J0, gw, V0 = reference_jacobians(ref)
     # Forms over the mesh's live local DOFs: without cross derivatives half of a tricubic element's are zero.
     live = ref.live_dofs()
     rel = opts.smoothing_units == "relative"
     ell = length_scale(ref, faces)
-    length = ell if rel else None
+    smooth = _smoothing(ref, faces, opts, live, ell if rel else None)
+    attach = _attachment_form(ref, attachments, opts, live)
+    quad = smooth if attach is None else attach + ElementQuadratic(smooth.H[None], smooth.b[None], smooth.c[None],
+                                                                   dofs=live)
+    kv = ell**2 if rel else 1.0
+    prob = _Problem(opts, ref, pts, base_w, nrm, n_pts, faces, free, u0, live, J0, gw, V0, quad, attach, smooth,
+                    _pattern(ref, free, live), ell, opts.volume_local * kv, opts.volume_global * kv,
+                    reference_jacobians(ref, GN_ORDER))
+    return prob, u_start
+
+
+def _checked_points(points, weights, dtype, dev) -> list[Tensor]:
+    """The subjects' points as ``(N_b, 3)`` tensors, checked with their weights (a subject named by index)."""
+    B = len(points)
+    pts_l = []
+    for b, pb in enumerate(points):
+        pb = torch.as_tensor(pb, dtype=dtype, device=dev)
+        who = f"subject {b}: " if B > 1 else ""
+        if pb.dim() != 2 or pb.shape[1] != 3 or pb.shape[0] == 0:
+            raise MeshError(f"{who}points must have shape (N, 3) with N > 0, got {tuple(pb.shape)}")
+        if not bool(torch.isfinite(pb).all()):
+            bad = torch.nonzero(~torch.isfinite(pb).all(-1)).reshape(-1)
+            raise MeshError(f"{who}{len(bad)} data point(s) are not finite (NaN/inf), first indices {bad[:10].tolist()}")
+        if weights[b] is not None:
+            wb = torch.as_tensor(weights[b], dtype=dtype)
+            if wb.shape != (len(pb),) or not bool(torch.isfinite(wb).all()) or bool((wb < 0).any()):
+                raise MeshError(f"{who}weights must be {len(pb)} finite values >= 0")
+        pts_l.append(pb)
+    return pts_l
+
+
+def _start(ref: HermiteMesh, u0: Tensor, free: Tensor, initial, opts: FitOptions) -> Tensor:
+    """The subjects' start ``(B, P, 3)``: the reference, or their ``initial`` parameters in the free rows
+    (checked: finite, the right shape, no inverted element)."""
+    u_start = u0.expand(len(initial), *u0.shape).clone()
+    for b, init in enumerate(initial):
+        if init is None:
+            continue
+        init = torch.as_tensor(init, dtype=ref.dtype, device=ref.device).detach()
+        if init.shape != u0.shape or not bool(torch.isfinite(init).all()):
+            raise MeshError(f"initial parameters must be finite with shape {tuple(u0.shape)}, got {tuple(init.shape)}")
+        u_start[b] = u0.index_copy(0, free, init[free])
+        ref.with_params(u_start[b]).check_inverted(opts.check_samples)
+    return u_start
+
+
+def _smoothing(ref: HermiteMesh, faces: np.ndarray, opts: FitOptions, live, length: float | None) -> ElementQuadratic:
+    """The smoothing priors' form (surface, volume, through-thickness, displacement), unshifted."""
     smooth = smoothing_term(ref, faces, opts.alpha, opts.beta, dofs=live, length=length).unshifted(ref)
     if opts.volume_smoothing:
         smooth = smooth + volume_smoothing_term(ref, opts.volume_smoothing, opts.volume_smoothing, dofs=live,
@@ -286,19 +312,19 @@ def _prepare(mesh, points, opts, weights, normals, attachments, initial, device,
         from ..objective import displacement_term
 
         smooth = smooth + displacement_term(ref, opts.displacement, dofs=live).unshifted(ref)
-    attach = None
-    if any(a is not None for a in attachments):
-        A = max(len(a[0]) for a in attachments if a is not None)
-        ae = _pad([None if a is None else a[0] for a in attachments], A, (), 0, torch.long, dev)
-        axi = _pad([None if a is None else a[1] for a in attachments], A, (3,), 0.5, dtype, dev)
-        at = _pad([None if a is None else a[2] for a in attachments], A, (3,), 0.0, dtype, dev)
-        aw = _pad([None if a is None else torch.ones(len(a[0])) for a in attachments], A, (), 0.0, dtype, dev)
-        q = quadratic_from_points(ref, ae, axi, at, aw, dofs=live)
-        attach = _per_subject_mean(q, aw.sum(-1) / opts.attachment_weight)
-    quad = smooth if attach is None else attach + ElementQuadratic(smooth.H[None], smooth.b[None], smooth.c[None],
-                                                                   dofs=live)
-    kv = ell**2 if rel else 1.0
-    prob = _Problem(opts, ref, pts, base_w, nrm, n_pts, faces, free, u0, live, J0, gw, V0, quad, attach, smooth,
-                    _pattern(ref, free, live), ell, opts.volume_local * kv, opts.volume_global * kv,
-                    reference_jacobians(ref, GN_ORDER))
-    return prob, u_start
+    return smooth
+
+
+def _attachment_form(ref: HermiteMesh, attachments, opts: FitOptions, live) -> ElementQuadratic | None:
+    """The attachments' form ``(B, ...)``, each subject's the mean over its points × ``attachment_weight``;
+    None without attachments."""
+    if not any(a is not None for a in attachments):
+        return None
+    dtype, dev = ref.dtype, ref.device
+    A = max(len(a[0]) for a in attachments if a is not None)
+    ae = _pad([None if a is None else a[0] for a in attachments], A, (), 0, torch.long, dev)
+    axi = _pad([None if a is None else a[1] for a in attachments], A, (3,), 0.5, dtype, dev)
+    at = _pad([None if a is None else a[2] for a in attachments], A, (3,), 0.0, dtype, dev)
+    aw = _pad([None if a is None else torch.ones(len(a[0])) for a in attachments], A, (), 0.0, dtype, dev)
+    q = quadratic_from_points(ref, ae, axi, at, aw, dofs=live)
+    return _per_subject_mean(q, aw.sum(-1) / opts.attachment_weight)
