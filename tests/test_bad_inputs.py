@@ -353,7 +353,7 @@ def test_output_unknown_suffix_found_before_the_fit(capsys, tmp_path, data, monk
         raise AssertionError("the output was not checked first")
 
     monkeypatch.setattr(facemorph.fit, "fit_surface", no)
-    monkeypatch.setattr(facemorph.cli, "_read", no)  # not even the mesh is read
+    monkeypatch.setattr(facemorph.cli.files, "read", no)  # not even the mesh is read
     out = tmp_path / "out.xyz"
     t0 = time.perf_counter()
     rc, stdout, err = cli(capsys, "fit-surface", data["mesh"], data["points"], "-o", out)

@@ -208,7 +208,7 @@ def test_internal_failure_exit_1(shell_file, monkeypatch, capsys):
     def boom(*a, **k):
         raise RuntimeError("kaboom")
 
-    monkeypatch.setattr(cli, "_read", boom)
+    monkeypatch.setattr(cli.files, "read", boom)
     assert cli.main(["info", str(shell_file)]) == 1
     err = capsys.readouterr().err
     assert "internal error: RuntimeError: kaboom" in err and "Traceback" not in err

@@ -84,13 +84,13 @@ def _stopper(lock_file: str | None, token: str) -> Callable[[dict], None]:
 
 
 def _with_lines(callback: Callable[[dict], None], sid: str | None) -> Callable[[dict], None]:
-    """``callback``, printing each round's line (:func:`facemorph.run.round_line`) on stderr first when a
+    """``callback``, printing each round's line (:func:`facemorph.cli.fit.round_line`) on stderr first when a
     subject id is given."""
     if sid is None:
         return callback
 
     def show(rec: dict) -> None:
-        from ..run import round_line
+        from ..cli.fit import round_line
 
         print(f"subject {sid}: {round_line(rec)}", file=sys.stderr, flush=True)
         callback(rec)
