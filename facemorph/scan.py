@@ -27,8 +27,9 @@ downsampling. Open3D is imported inside the functions that use it.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping, NamedTuple, Optional
+from typing import NamedTuple
 
 import numpy as np
 
@@ -37,16 +38,17 @@ from .io.scans import Scan, read_scan
 
 __all__ = [
     "PreprocessOptions",
-    "StepReport",
-    "preprocess",
-    "read_scan",
     "Scan",
+    "StepReport",
     "boundary_edges",
     "distance_to_boundary",
-    "orient_normals",
     "estimate_normals",
-    "vertex_normals",
+    "orient_normals",
+    "preprocess",
+    "read_scan",
+    "region_mask",
     "surface_distance",
+    "vertex_normals",
 ]
 
 log = logging.getLogger(__name__)
@@ -86,17 +88,17 @@ class PreprocessOptions:
         tangent_k: neighbours for ``orient="tangent"``.
     """
 
-    crop_box: Optional[tuple] = None
-    crop_sphere: Optional[tuple] = None
-    landmark_radius: Optional[float] = None
-    boundary_distance: Optional[float] = None
+    crop_box: tuple | None = None
+    crop_sphere: tuple | None = None
+    landmark_radius: float | None = None
+    boundary_distance: float | None = None
     boundary_radius: float = 5.0
     boundary_max_nn: int = 30
     boundary_angle: float = 90.0
-    voxel_size: Optional[float] = None
-    statistical_neighbors: Optional[int] = None
+    voxel_size: float | None = None
+    statistical_neighbors: int | None = None
     statistical_std_ratio: float = 2.0
-    radius_min_points: Optional[int] = None
+    radius_min_points: int | None = None
     radius_radius: float = 5.0
     normals: bool = True
     recompute_normals: bool = False
@@ -168,6 +170,17 @@ def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
         np.add.at(vn, f[:, k], fn)
     n = np.linalg.norm(vn, axis=1, keepdims=True)
     return vn / np.where(n > 0, n, 1.0)
+
+
+def region_mask(points: np.ndarray, centres: np.ndarray, radius: float) -> np.ndarray:
+    """``(M,)`` bool: points within ``radius`` mm of any of ``centres`` ``(K, 3)`` (a rigid region)."""
+    from scipy.spatial import cKDTree
+
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    if not len(c):
+        return np.zeros(len(points), dtype=bool)
+    d, _ = cKDTree(c).query(points, k=1)
+    return d <= radius
 
 
 def surface_distance(query: np.ndarray, scan: Scan, k: int = 8) -> np.ndarray:
@@ -260,8 +273,6 @@ def preprocess(
     if o.landmark_radius is not None:
         if landmarks is None:
             raise FacemorphError(f"{where}: landmark_radius cropping needs landmarks")
-        from .registration import region_mask
-
         lm = np.stack(list(landmarks.values())) if isinstance(landmarks, Mapping) else np.asarray(landmarks, np.float64)
         lm = lm.reshape(-1, 3)
         lm = lm[np.isfinite(lm).all(axis=1)]
