@@ -476,3 +476,34 @@ def test_cli_register_scan_in_metres(tmp_path, rng, capsys):
                      "-o", str(tmp_path / "T2.json"), "--model-units", "mm", "--units", "m"])
     err = capsys.readouterr().err
     assert code == 2 and "needs model normals" in err
+
+
+@pytest.mark.parametrize("kind", ["mesh", "cloud"])
+def test_a_scan_landmark_off_the_scan_surface_is_left_out(kind, rng):
+    """A landmark is a point of the skin: one 10 mm off the scan's surface (its triangles, or a cloud's local
+    plane) is rejected before the similarity and reported with its distance; the others register exactly.
+    When more than half are off, the landmarks are not the scan's: refused, the worst named."""
+    import trimesh
+
+    from facemorph.scan import surface_distance
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=80.0)
+    pts = np.asarray(sphere.vertices)
+    scan = Scan(pts, faces=np.asarray(sphere.faces)) if kind == "mesh" else Scan(pts)
+    ids = [0, 40, 200, 700, 1500, 2300]
+    lms = {f"p{i}": pts[k] for i, k in enumerate(ids)}
+    assert float(np.abs(surface_distance(np.stack(list(lms.values())), scan)).max()) < 0.05
+    G = Transform.from_similarity(1.1, random_rotation(rng, 0.3), np.array([3.0, -2.0, 5.0]))
+    model = {k: G.apply_points(v[None])[0] for k, v in lms.items()}
+    moved = dict(lms)
+    moved["p3"] = lms["p3"] * (1 + 10.0 / 80.0)  # 10 mm outward, off the sphere
+    T = register(scan, moved, model, options=RegistrationOptions(icp=False))
+    assert T.rejected == ("p3",) and T.stages["off_surface"]["p3"] == pytest.approx(10.0, abs=0.3)
+    np.testing.assert_allclose(T.matrix, G.matrix, atol=1e-8)
+    # no surface test without a scan or with surface_tolerance=None: the similarity's own rejection is all
+    T2 = register(scan, moved, model, options=RegistrationOptions(icp=False, surface_tolerance=None))
+    assert "off_surface" not in T2.stages or not T2.stages["off_surface"]
+    far = {k: v * 1.2 for k, v in lms.items()}  # every landmark 16 mm out: another frame or units
+    with pytest.raises(LandmarkError, match="from the scan's surface") as e:
+        register(scan, far, model, options=RegistrationOptions(icp=False))
+    assert "are they this scan's" in str(e.value)
