@@ -135,9 +135,13 @@ class FitRounds:
         started = any(i is not None for i in (initial or [])) and not bool((self.u_start == prob.u0).all())
         self.landmarks = None if landmarks is None else list(landmarks)
         first = self._reference_round()
-        state = _measure(prob, self.u_start, first) if started else first
-        if started and initial_projection is not None:
-            state = _restore_projection(prob, state, initial_projection)
+        if started and initial_projection is not None and all(p is not None for p in initial_projection):
+            # every subject's projection at its start is known (checkpointed): none is projected again
+            state = _restore_projection(prob, _Round(self.u_start, first.proj, first.w, []), initial_projection)
+        else:
+            state = _measure(prob, self.u_start, first) if started else first
+            if started and initial_projection is not None:
+                state = _restore_projection(prob, state, initial_projection)
         self.state, self.m0 = state, first.metrics
         for b in range(B):
             if state.metrics[b]["points_used"] == 0:
