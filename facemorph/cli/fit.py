@@ -71,7 +71,7 @@ def cli_fit(args) -> int:
 def add_fit(sub, common) -> None:
     q = sub.add_parser("fit", parents=[common], help="run a YAML-configured, resumable fit (model, scan, muscles)",
                        description="Fit a face model (host + embedded muscles) to a scan as CONFIG (YAML, see "
-                       "facemorph.runconfig and configs/) describes, with key=value overrides of dotted keys (e.g. "
+                       "docs/config.md and configs/) describes, with key=value overrides of dotted keys (e.g. "
                        "fit.volume_local=10 scan.synthetic.points=2000). Writes a run directory: resolved config, "
                        "versions, log, per-round metrics.jsonl, checkpoints, the customized meshes (EX, VTK), "
                        "metrics.json (Table 1), figures, and DONE last. Exit codes: 0 done, 2 bad config or input, "
