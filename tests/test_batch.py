@@ -575,7 +575,7 @@ def test_a_larger_max_outer_resumes_each_subject_from_its_checkpoint(first, tmp_
     for sid in ("s01", "s02", "s03"):
         a, b = (read_ex(o / "subjects" / sid / "host.exf") for o in (out, out3))
         gap = float((a.evaluate(*_grid(a)) - b.evaluate(*_grid(b))).norm(dim=-1).max())
-        assert gap <= 1e-3  # measured 0 to 3e-5 mm: a resumed fit rebuilds its preconditioner
+        assert gap <= 1e-3  # 0 to 3e-5 mm measured before checkpoints held the projection
 
 
 def _grid(mesh):
