@@ -11,7 +11,7 @@ The problem
     *Scan*: ``facemorph.data.james()``: a real textured face scan (6,393 vertices, mm) and its 68 landmarks,
     renamed to iBUG-68 order (``lm00 .. lm67``).
     *Model*: ``facemorph.template.fsaverage_face_model()`` (the MRI-derived fsaverage head of the mne wheel,
-    DESIGN §9; host 10 × 8 × 2 tricubic elements, 80 skin faces, 7 muscles, 11 skin landmarks). Fallback
+    docs/design.md#data-sources; host 10 × 8 × 2 tricubic elements, 80 skin faces, 7 muscles, 11 skin landmarks). Fallback
     (``--model shell``, or ``auto`` when ``facemorph.template`` does not import): the builtin shell model of
     :func:`facemorph.run.shell_face_model`, whose landmarks are *derived*: James's landmarks placed in the
     shell's frame by their anatomical frame (eye corners, nasion, chin), then the closest skin material points.

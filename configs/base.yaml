@@ -16,7 +16,7 @@ fit:
   exclude_boundary: auto   # keep points beyond the skin's edge within a few noise widths (docs/design.md)
 transfer:
   outside: error           # a muscle point outside the host is an error
-  method: full             # all nodal derivatives (DESIGN.md §7)
+  method: full             # all nodal derivatives (docs/design.md#transfer-mathematics)
 output:
   figures: true
   formats: [exf, vtu, vtp]

@@ -1,4 +1,4 @@
-"""Real data that no one here wrote, fetched from PyPI at run time and cached (``DESIGN.md`` §9).
+"""Real data that no one here wrote, fetched from PyPI at run time and cached (``docs/design.md#data-sources``).
 
 The cache is ``$FACEMORPH_CACHE`` or ``~/.cache/facemorph``. Nothing fetched here is committed.
 

@@ -1,6 +1,6 @@
 """One-dimensional bases, their tensor products and Gauss rules.
 
-Conventions (``DESIGN.md`` §3): cubic Hermite on ξ ∈ [0, 1] with
+Conventions (``docs/design.md#mesh-conventions``): cubic Hermite on ξ ∈ [0, 1] with
 
     ψ⁰₁ = 1 − 3ξ² + 2ξ³,  ψ¹₁ = ξ(ξ − 1)²,  ψ⁰₂ = ξ²(3 − 2ξ),  ψ¹₂ = ξ²(ξ − 1),
 

@@ -359,7 +359,7 @@ def test_annotated_groups_markers_datapoints(annotated, tmp_path, rng):
 
 # ====================================================================== faces
 def test_face_numbering_matches_zinc(tmp_path):
-    """DESIGN §3: face f of an element's Faces list is 1: ξ1=0, 2: ξ1=1, 3: ξ2=0, 4: ξ2=1, 5: ξ3=0, 6: ξ3=1."""
+    """docs/design.md#mesh-conventions: face f of an element's Faces list is 1: ξ1=0, 2: ξ1=1, 3: ξ2=0, 4: ξ2=1, 5: ξ3=0, 6: ξ3=1."""
     mesh = structured_mesh(shell_map(radius=50.0, thickness=10.0), (1, 1, 1))  # one curved element
     mesh.groups = {}  # no faces in the file: Zinc makes and numbers its own
     path = tmp_path / "one.exf"

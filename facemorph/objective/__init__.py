@@ -1,4 +1,4 @@
-"""Terms of the fitting objective F = F_D + F_S + F_V + F_A (``DESIGN.md`` §6), each a differentiable function
+"""Terms of the fitting objective F = F_D + F_S + F_V + F_A (``docs/design.md#the-objective``), each a differentiable function
 of the nodal parameters ``u`` ``(..., P, 3)``.
 
 One mechanism carries every term that is quadratic in ``u`` once material points are fixed (data,

@@ -1,6 +1,6 @@
 """Rigid and similarity registration of a scan to a model: landmarks first, then ICP on the surface.
 
-The pipeline (``DESIGN.md`` §2) takes a scan and its landmarks to the model's frame:
+The pipeline (``docs/design.md#the-pipeline``) takes a scan and its landmarks to the model's frame:
 
 1. **Landmarks.** A weighted Umeyama (1991) fit x′ = s R x + t (:func:`umeyama`, torch, float64, any
    leading batch shape). Wrong landmarks are found by least median of squares over minimal 3-point subsets
