@@ -1,22 +1,8 @@
 """Named landmarks: reading, writing, renaming and matching.
 
-Landmarks are an insertion-ordered ``dict`` from name to a ``(3,)`` float64 array (mm). Files:
-
-- **CSV** ``name,x,y,z`` (header optional; ``#`` comments).
-- **JSON**: ``{"name": [x, y, z], ...}``, or ``[{"name": ..., "x": ..., "y": ..., "z": ...}, ...]``
-  (also ``"point": [x, y, z]``), optionally wrapped as ``{"landmarks": ...}``.
-- **MeshLab** ``.pp`` (PickedPoints XML): ``<point x= y= z= name= active=/>``; inactive points are skipped.
-- **menpo** ``.ljson`` versions 1–3: points plus label groups (``labels`` with ``mask`` lists). Points are
-  named ``lm00 .. lmNN`` by index (``naming="index"``; for the 68-point iBUG mark-up that is ``lm00 ..
-  lm67``) or ``<label>_<k>`` by label group and index within it (``naming="label"``). ``null`` points
-  (menpo's missing landmarks) become NaN, which registration refuses by name.
-
-Model landmarks may also be *material points* of a Hermite mesh: ``(element identifier, ξ)`` pairs from a
-CSV ``name,element_id,xi1,xi2[,xi3]`` or the mesh's own markers (EX ``marker_location``), evaluated with
-:meth:`HermiteMesh.evaluate`.
-
-A *name map* pairs scan names with model names (a dict ``{scan_name: model_name}`` or a CSV of pairs; a
-header ``scan,model`` or ``model,scan`` fixes the order, otherwise the first column is the scan's).
+Landmarks are an insertion-ordered ``dict`` from name to a ``(3,)`` float64 array (mm), read from CSV, JSON,
+MeshLab ``.pp`` or menpo ``.ljson`` files, or taken as material points of a Hermite mesh; name maps pair a
+scan's names with a model's. The formats and their rules: ``docs/landmarks.md#landmark-files``.
 """
 
 from __future__ import annotations
