@@ -1,27 +1,8 @@
 """Scan preprocessing (Open3D): crop, boundary trimming, voxel downsampling, outlier removal, normals.
 
-:func:`preprocess` runs the steps a :class:`PreprocessOptions` turns on, in this order, and reports each
-one (points in, points out) in the returned list of :class:`StepReport`:
-
-1. ``crop_box`` — keep points inside an axis-aligned box (mm);
-2. ``crop_sphere`` — keep points within a sphere;
-3. ``crop_landmarks`` — keep points within ``landmark_radius`` of any of the given landmarks;
-4. ``boundary`` — drop points within ``boundary_distance`` of the scan's open boundary: for a mesh, the
-   distance to its boundary edges (edges with one triangle), exact point-to-segment; for a point cloud,
-   the distance to the boundary points Open3D's ``compute_boundary_points`` finds. Scanner data are worst
-   at the edge of the field of view (grazing angles, hair, partial triangles);
-5. ``voxel`` — voxel-grid downsampling (one averaged point per occupied voxel; triangles are dropped);
-6. ``statistical_outliers`` — Open3D's statistical outlier removal (mean distance to ``k`` neighbours beyond
-   ``std_ratio`` standard deviations);
-7. ``radius_outliers`` — Open3D's radius outlier removal (fewer than ``n`` neighbours within ``radius``);
-8. ``normals`` — estimate normals (Open3D, hybrid KD-tree search) unless the scan has them or
-   ``recompute_normals``; a mesh scan takes area-weighted vertex normals from its triangles; then orient
-   them: ``"centroid"`` (away from the centroid: outward for a face or head scan), ``"viewpoint"`` (towards
-   ``viewpoint``, a scanner's position), ``"tangent"`` (Open3D's consistent tangent planes, then outward
-   on average) or ``"none"``.
-
-Triangles survive cropping and point removal (those with a removed vertex are dropped) but not voxel
-downsampling. Open3D is imported inside the functions that use it.
+:func:`preprocess` runs the steps a :class:`PreprocessOptions` turns on, in a fixed order, and reports each
+(points in, points out) as a :class:`StepReport`. Open3D is imported inside the functions that use it. The
+steps, their order and options: ``docs/scans.md#preprocessing-facemorphscan``.
 """
 
 from __future__ import annotations

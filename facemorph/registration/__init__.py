@@ -1,26 +1,9 @@
 """Rigid and similarity registration of a scan to a model: landmarks first, then ICP on the surface.
 
-The pipeline (``docs/design.md#the-pipeline``) takes a scan and its landmarks to the model's frame:
-
-1. **Landmarks.** A weighted Umeyama (1991) fit x′ = s R x + t (:func:`umeyama`, torch, float64, any
-   leading batch shape). Wrong landmarks are found by least median of squares over minimal 3-point subsets
-   (all of them when there are few, else a seeded random sample; :func:`robust_umeyama`): the best subset
-   gives a robust scale σ of the residuals, landmarks beyond ``2.5 σ`` (or a given threshold) are rejected
-   and the fit is repeated on the rest until the set is stable.
-2. **ICP.** Open3D's point-to-plane ICP with a robust kernel (Tukey or Huber) refines the rotation and
-   translation against the model's surface (a Hermite mesh's ``skin`` face group, a triangle mesh, or
-   points with normals), optionally restricted to rigid regions: model points within a radius of chosen
-   model landmarks (forehead, nose bridge), or an explicit mask. ICP keeps the landmark scale.
-
-The result is a :class:`Transform` (4 × 4 matrix, scan → model) that applies to points, scans, triangle
-meshes and Hermite meshes, with per-landmark residuals, the rejected landmarks and the ICP statistics,
-and that round-trips through JSON.
-
-torch, numpy and kornia (axis-angle conversions) are the math; Open3D is imported only inside the ICP
-functions, so ``import facemorph.registration`` does not load it.
-
-One module a part: :mod:`.similarity` (Umeyama, robust Umeyama), :mod:`.transform` (:class:`Transform`),
-:mod:`.icp` (model surfaces, ICP) and :mod:`.pipeline` (:class:`RegistrationOptions`, :func:`register`).
+A robust weighted Umeyama fit x′ = s R x + t on landmarks (wrong ones rejected by least median of squares),
+refined by Open3D's point-to-plane ICP; the result is a :class:`Transform` (scan → model) with its residuals.
+One module a part: :mod:`.similarity`, :mod:`.transform`, :mod:`.icp`, :mod:`.pipeline`. Its place in the
+pipeline (``docs/design.md#the-pipeline``) and the method: ``docs/scans.md#registration-facemorphregistration``.
 """
 
 from __future__ import annotations
