@@ -1,21 +1,9 @@
 """Figures of a customization, rendered off-screen (pyvista; matplotlib for curves), and surfaces with data.
 
-- :func:`skin_error_figure`: the fitted surface coloured by the projection error of the scan points, one
-  panel per mesh (e.g. the initial model and the customized one), as in the paper's Fig. 3;
-- :func:`muscle_figure`: the customized muscles coloured by a per-point value (their error against a known
-  truth, or their displacement), with the reference muscles as wireframes inside the translucent skin;
-  ``focus`` frames one muscle;
-- :func:`convergence_figure`: data RMS, material-point RMS (when known), volume change, objective terms and
-  L-BFGS evaluations per ICP round (matplotlib when installed, else a pyvista chart);
-- :func:`save_surface` / :func:`surface_polydata`: a face group's (or the external) surface as VTK PolyData
-  with point data evaluated at the vertices' material points.
-
-Per-vertex projection errors (:func:`surface_error_field`): every scan point is projected onto the surface;
-a surface point takes the inverse-distance mean of the errors of the k nearest projected points, and is
-left blank (NaN, drawn grey) where no scan point projects within three mean data spacings.
-
-pyvista, scipy and matplotlib are imported inside the functions that need them; the camera looks along the
-surface's mean outward normal (the face's front for a face model), with +z up.
+:func:`skin_error_figure` (the paper's Fig. 3), :func:`muscle_figure`, :func:`convergence_figure`, and
+:func:`save_surface` / :func:`surface_polydata` (a face group as VTK PolyData with point data). pyvista, scipy
+and matplotlib are imported inside the functions that need them. What each figure shows and how the
+per-vertex errors are formed: ``docs/run.md#figures-facemorphvis``.
 """
 
 from __future__ import annotations
