@@ -1,16 +1,8 @@
 """Directories facemorph owns: the run-directory marker, what facemorph writes there, and directory locks.
 
-A run directory (``facemorph fit``) and a batch subject directory (``facemorph batch``) are facemorph's only
-when facemorph marked it: :data:`MARKER` (``.facemorph-run``, JSON with the facemorph version, the kind and
-the time) is the first file written into it. Replacing a run (``output.overwrite: true``, a batch rerunning
-a subject) removes only the files facemorph writes there (:func:`is_output`: the run's known outputs and
-temporary files), never any other file: a user's ``notes.txt`` beside a run stays. A directory without the
-marker is used only when it is empty or holds nothing but facemorph's outputs (a run directory from before
-markers); one that holds other files is refused.
-
-:class:`DirLock` is one process at a time in a directory: an ``O_EXCL`` lock file holding the pid, host,
-start time and a token; a lock whose process is dead (same host) is taken over. ``facemorph batch`` holds
-``OUTPUT/.batch.lock``, ``facemorph fit`` (every run, a batch's subjects too) ``RUN_DIR/.facemorph.lock``.
+:data:`MARKER` (``.facemorph-run``) is the first file of every run or batch-subject directory; replacing a run
+removes only what :func:`is_output` recognises; :class:`DirLock` keeps one process at a time in a directory.
+The rules: ``docs/run.md#the-run-directory``.
 """
 
 from __future__ import annotations
