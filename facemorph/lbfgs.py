@@ -1,16 +1,9 @@
 """A batched L-BFGS: B independent problems minimised side by side, each with its own line search.
 
-The fit's inner solve passes a preconditioner, an approximation ``P ≈ H⁻¹`` of the inverse Hessian (its
-Gauss–Newton factorization): it is the two-loop recursion's initial matrix, so the first direction is the
-Gauss–Newton step, the unit step is the natural trial step and a backtracking (Armijo) line search is
-enough. (This equals plain L-BFGS on the variables ``y = U x`` with ``UᵀU = P⁻¹``, without forming ``U``.) Stacking B subjects
-into one ``torch.optim.LBFGS`` would couple them: one step length for all, curvature pairs and the
-two-loop recursion's scalars taken over the concatenated vector (one subject's scale distorts another's
-direction), and a single stopping test (a finished subject keeps being moved while the slowest one
-converges). Here every subject has its own history, step length, curvature test and stopping test; only
-the objective evaluations are shared (one batched call for all subjects). With B = 1 it is plain L-BFGS.
-
-This module imports torch only.
+Every subject has its own history, step length, curvature test and stopping test; only the objective
+evaluations are shared. A preconditioner ``P ≈ H⁻¹`` (the fit's Gauss–Newton factor) is the two-loop
+recursion's initial matrix. With B = 1 it is plain L-BFGS. Why not ``torch.optim.LBFGS``: ``docs/design.md``,
+"The solver". This module imports torch only.
 """
 
 from __future__ import annotations

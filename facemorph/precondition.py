@@ -1,19 +1,10 @@
 """Preconditioners of the fit's inner solve: factorizations of a Gauss–Newton Hessian assembled from element
 blocks over the free unknowns (3 per free parameter row, row-major like ``u[free]``).
 
-:class:`HessianPattern` fixes, once per fit, where every element block entry lands (the element DOF map
-decides it); each round then scatters its blocks into the pattern's values and factors them:
-
-- :class:`BandedCholesky` (the CPU default): unknowns ordered by reverse Cuthill–McKee on the node graph,
-  LAPACK's banded Cholesky of the diagonally scaled matrix in float32 (float64 where float32 is not positive
-  definite). A face model is a thin shell, so its band is the width of one cross-section of nodes.
-- :class:`SparseLU` (bands too wide for that): SuperLU with the symmetric minimum-degree ordering.
-- :class:`DenseCholesky` (other devices): ``torch.linalg.cholesky`` of the dense matrix.
-- :class:`NodeBlocks`: per-node blocks only (cheap, many more iterations); the fallback.
-
-Every preconditioner is a small object with ``apply(g)``: ``≈ H⁻¹ g`` for ``g`` ``(n,)`` or ``(n, k)``.
-
-This module imports torch and numpy only (scipy inside the functions that use it).
+:class:`HessianPattern` fixes once per fit where every block entry lands; each round scatters and factors:
+:class:`BandedCholesky` (CPU default), :class:`SparseLU`, :class:`DenseCholesky` (other devices), :class:`NodeBlocks`
+(fallback), each with ``apply(g) ≈ H⁻¹ g``. Why and when each: ``docs/design.md``, "The solver". This module
+imports torch and numpy only (scipy inside the functions that use it).
 """
 
 from __future__ import annotations
