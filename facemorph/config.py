@@ -11,15 +11,11 @@ import typing
 from pathlib import Path
 from typing import Any, Mapping, Sequence, TypeVar
 
-from .errors import FacemorphError, FileFormatError
+from .errors import ConfigError, FileFormatError  # ConfigError re-exported: it lived here
 
 __all__ = ["ConfigError", "parse_overrides", "apply_overrides", "construct", "load_yaml", "MAX_YAML_NODES"]
 
 T = TypeVar("T")
-
-
-class ConfigError(FacemorphError, ValueError):
-    """A bad option: unknown key, wrong type or malformed ``key=value``."""
 
 
 # ------------------------------------------------------------------------------------------------ YAML files

@@ -1,6 +1,20 @@
-"""Exceptions raised by facemorph. Every error a user can cause derives from :class:`FacemorphError`."""
+"""Exceptions and warnings raised by facemorph, all in one place.
+
+Every error a user can cause derives from :class:`FacemorphError`; those about a bad value (a mesh, an
+option, a file, landmarks) also derive from :class:`ValueError`, so ``except ValueError`` keeps working.
+Warnings derive from :class:`UserWarning`. The classes are re-exported where they were first defined
+(``facemorph.config.ConfigError``, ``facemorph.fit.FitError``, ...); both names are the same object.
+
+This module imports nothing from facemorph (every other module may import it without a cycle).
+"""
 
 from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # annotations only: importing the mesh here would be a cycle
+    from .mesh import HermiteMesh
 
 __all__ = [
     "FacemorphError",
@@ -10,6 +24,14 @@ __all__ = [
     "MissingDependencyError",
     "OutsideHostError",
     "WriteError",
+    "ConfigError",
+    "FitError",
+    "LandmarkError",
+    "PopulationError",
+    "ResourceError",
+    "TemplateError",
+    "UnitsWarning",
+    "require",
 ]
 
 
@@ -66,6 +88,54 @@ class WriteError(FacemorphError, OSError):
 
 class MissingDependencyError(FacemorphError, ImportError):
     """An optional dependency is needed by the feature in use; the message says what to install."""
+
+
+class ConfigError(FacemorphError, ValueError):
+    """A bad option: unknown key, wrong type or malformed ``key=value``."""
+
+
+class FitError(FacemorphError, RuntimeError):
+    """The fit diverged or produced inverted elements.
+
+    ``history`` holds the iterations done so far, ``elements`` the identifiers of inverted elements, and
+    ``mesh`` the rejected state (for diagnosis only; it is never returned as a result).
+    """
+
+    def __init__(
+        self, message: str, history: list[dict] | None = None, elements: Sequence[int] = (), mesh: HermiteMesh | None = None
+    ):
+        super().__init__(message)
+        self.history = list(history or [])
+        self.elements = list(elements)
+        self.mesh = mesh
+
+
+class LandmarkError(FacemorphError, ValueError):
+    """Landmarks that cannot be used: too few, unmatched names, collinear, NaN. ``names`` lists the culprits."""
+
+    def __init__(self, message: str, names: Iterable[str] = ()):
+        super().__init__(message)
+        self.names = list(names)
+
+
+class PopulationError(MeshError):
+    """Customized models that cannot be pooled (no subjects, different topology); ``subject`` names the culprit."""
+
+    def __init__(self, message: str, subject: str | None = None):
+        super().__init__(message)
+        self.subject = subject
+
+
+class ResourceError(FacemorphError, MemoryError):
+    """The work would need more memory than the machine has; the message gives both and what to do."""
+
+
+class TemplateError(FacemorphError, ValueError):
+    """A surface or landmarks that a face model cannot be built on; the message says why."""
+
+
+class UnitsWarning(UserWarning):
+    """A scan's (or landmarks') units were inferred from its size and the coordinates rescaled."""
 
 
 def require(module: str, extra: str, feature: str):

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 
-from .errors import FacemorphError
+from .errors import FacemorphError, ResourceError  # ResourceError re-exported: it lived here
 
 __all__ = ["ResourceError", "BYTES_PER_POINT", "available_memory", "check_memory", "fit_memory", "mesh_memory",
            "human"]
@@ -24,10 +24,6 @@ BYTES_PER_POINT = 8_000
 BYTES_PER_ELEMENT = 40_000
 #: The share of the available memory one piece of work may plan to use.
 USABLE_SHARE = 0.9
-
-
-class ResourceError(FacemorphError, MemoryError):
-    """The work would need more memory than the machine has; the message gives both and what to do."""
 
 
 def human(n: float) -> str:

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from ..errors import FacemorphError
+from ..errors import FitError  # re-exported: it lived here
 from ..mesh import HermiteMesh
 
 #: Why a fit stopped (``metrics["stop_reason"]``).
@@ -17,22 +16,6 @@ STOP_REASONS = {
     "max_outer": "max_outer rounds were run",
     "stopped": "the caller's on_round hook stopped it (e.g. a run's own round budget)",
 }
-
-
-class FitError(FacemorphError, RuntimeError):
-    """The fit diverged or produced inverted elements.
-
-    ``history`` holds the iterations done so far, ``elements`` the identifiers of inverted elements, and
-    ``mesh`` the rejected state (for diagnosis only; it is never returned as a result).
-    """
-
-    def __init__(
-        self, message: str, history: list[dict] | None = None, elements: Sequence[int] = (), mesh: HermiteMesh | None = None
-    ):
-        super().__init__(message)
-        self.history = list(history or [])
-        self.elements = list(elements)
-        self.mesh = mesh
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from ..errors import FacemorphError, FileFormatError
+from ..errors import FacemorphError, FileFormatError, LandmarkError  # LandmarkError re-exported: it lived here
 from .atomic import atomic_write_text
 
 __all__ = [
@@ -57,14 +57,6 @@ log = logging.getLogger(__name__)
 LANDMARK_SUFFIXES = (".csv", ".json", ".pp", ".ljson")
 
 Landmarks = dict  # name -> (3,) float64
-
-
-class LandmarkError(FacemorphError, ValueError):
-    """Landmarks that cannot be used: too few, unmatched names, collinear, NaN. ``names`` lists the culprits."""
-
-    def __init__(self, message: str, names: Iterable[str] = ()):
-        super().__init__(message)
-        self.names = list(names)
 
 
 def _add(out: dict, name: str, xyz, p: Path, line: int | None) -> None:

@@ -8,15 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import MeshError
-
-
-class PopulationError(MeshError):
-    """Customized models that cannot be pooled (no subjects, different topology); ``subject`` names the culprit."""
-
-    def __init__(self, message: str, subject: str | None = None):
-        super().__init__(message)
-        self.subject = subject
+from ..errors import MeshError, PopulationError  # PopulationError re-exported: it lived here
 
 
 def parameter_matrix(params: Sequence) -> np.ndarray:

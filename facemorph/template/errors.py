@@ -1,11 +1,7 @@
-"""The face model's error."""
+"""The face model's error (defined in :mod:`facemorph.errors`, re-exported here where it lived)."""
 
 from __future__ import annotations
 
-from ..errors import FacemorphError
+from ..errors import TemplateError
 
 __all__ = ["TemplateError"]
-
-
-class TemplateError(FacemorphError, ValueError):
-    """A surface or landmarks that a face model cannot be built on; the message says why."""
