@@ -39,7 +39,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..errors import FacemorphError, FileFormatError, require
+from ..errors import FacemorphError, FileFormatError, UnitsWarning, require  # UnitsWarning re-exported
 from .atomic import atomic_write
 
 __all__ = [
@@ -68,10 +68,6 @@ MICROMETRE_ABOVE = 5000.0
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
 CLOUD_SUFFIXES = (".xyz", ".xyzn", ".xyzrgb", ".pcd", ".pts")
 SCAN_SUFFIXES = MESH_SUFFIXES + CLOUD_SUFFIXES
-
-
-class UnitsWarning(UserWarning):
-    """A scan's (or landmarks') units were inferred from its size and the coordinates rescaled."""
 
 
 @dataclass(frozen=True, eq=False)
