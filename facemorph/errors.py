@@ -91,7 +91,8 @@ class MissingDependencyError(FacemorphError, ImportError):
 
 
 class ConfigError(FacemorphError, ValueError):
-    """A bad option: unknown key, wrong type or malformed ``key=value``."""
+    """A bad option: an unknown key, a wrong type, a value out of range or an unknown choice, a malformed
+    ``key=value`` — in a config file, on the command line, in an options dataclass or as a keyword argument."""
 
 
 class FitError(FacemorphError, RuntimeError):

@@ -8,7 +8,9 @@ local nodes numbered n = i₁ + 2 i₂ + 4 i₃ (ξ₁ fastest) and nodal value 
 d/ds1, d/ds2, d2/ds1ds2, d/ds3, d2/ds1ds3, d2/ds2ds3, d3/ds1ds2ds3). Element-local DOFs are node-major:
 local DOF ``n * n_labels + k``. Linear Lagrange directions carry only k = 0.
 
-This module imports torch and numpy only.
+This module imports torch and numpy only. Its checks raise plain ValueError on purpose: they are programming
+asserts of the math kernel (callers such as :class:`~facemorph.mesh.HermiteMesh` validate what a user gives,
+with :class:`~facemorph.errors.MeshError`, before it gets here).
 """
 
 from __future__ import annotations

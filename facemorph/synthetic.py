@@ -19,6 +19,7 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor
 
+from .errors import ConfigError
 from .mesh import HermiteMesh
 
 __all__ = ["shear_y", "shear_z", "compose", "sag_map", "cheek_map", "twist_map", "radial_bulge_map", "twist_bulge_map", "SyntheticCase", "make_case", "sample_surface"]
@@ -126,7 +127,7 @@ def make_case(
 
     maps = {"sag": sag_map, "cheek": cheek_map}
     if name not in maps:
-        raise ValueError(f"unknown synthetic case {name!r}; expected one of {sorted(maps)}")
+        raise ConfigError(f"unknown synthetic case {name!r}; expected one of {sorted(maps)}")
     mesh = shell_mesh((10, 8, 2)) if mesh is None else mesh
     phi = maps[name]()
     g = torch.Generator().manual_seed(seed)

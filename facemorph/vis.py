@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .errors import MeshError, require
+from .errors import ConfigError, MeshError, require
 from .io.atomic import atomic_write
 from .mesh import HermiteMesh
 
@@ -286,7 +286,7 @@ def muscle_figure(
     dirs = {"front": front, "side": side, "oblique": _oblique(front)}
     bad = [v for v in views if v not in dirs]
     if bad or not views:
-        raise ValueError(f"views must be some of {sorted(dirs)}, got {views}")
+        raise ConfigError(f"views must be some of {sorted(dirs)}, got {views}")
     pv, pl = _plotter(window_size, shape=(1, len(views)))
     skin = surface_polydata(host, group, resolution)
     polys = {n: surface_polydata(muscles[n], None, resolution, {"value": values[n]}) for n in names}
@@ -320,7 +320,7 @@ def convergence_figure(history: Sequence[Mapping], path: str | os.PathLike, size
     model), material-point RMS against the truth when recorded, volume change, the objective's terms, and
     L-BFGS evaluations. matplotlib when installed (no pyplot state is touched), else a pyvista chart."""
     if not history:
-        raise ValueError("convergence_figure needs at least one round")
+        raise ConfigError("convergence_figure needs at least one round")
     rounds = np.array([int(h.get("round", h.get("iteration", i + 1))) for i, h in enumerate(history)])
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg

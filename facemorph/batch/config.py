@@ -50,14 +50,14 @@ class BatchConfig:
     def __post_init__(self) -> None:
         if self.executor not in _EXECUTORS:
             close = difflib.get_close_matches(str(self.executor), _EXECUTORS, n=1)
-            raise ValueError(f"executor must be one of {', '.join(_EXECUTORS)}, got {self.executor!r}"
+            raise ConfigError(f"executor must be one of {', '.join(_EXECUTORS)}, got {self.executor!r}"
                              + (f"; did you mean {close[0]!r}?" if close else ""))
         if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
+            raise ConfigError(f"workers must be >= 1, got {self.workers}")
         if self.threads < 1:
-            raise ValueError(f"threads must be >= 1, got {self.threads}")
+            raise ConfigError(f"threads must be >= 1, got {self.threads}")
         if self.batched < 0:
-            raise ValueError(f"batched must be >= 0, got {self.batched}")
+            raise ConfigError(f"batched must be >= 0, got {self.batched}")
 
     def at(self, key: str) -> str:
         """Where ``key`` was set: ``"file:line"``, ``"command line"``, or the config file."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from ..errors import FitError  # re-exported: it lived here
+from ..errors import ConfigError, FitError  # FitError re-exported: it lived here
 from ..mesh import HermiteMesh
 
 #: Why a fit stopped (``metrics["stop_reason"]``).
@@ -73,36 +73,36 @@ class FitOptions:
                      "divergence_factor", "landmark_radius", "landmark_scale"):
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a finite number >= 0, got {v}")
+                raise ConfigError(f"{name} must be a finite number >= 0, got {v}")
         for name in ("alpha", "beta"):
             if any(not math.isfinite(a) or a < 0 for a in getattr(self, name)):
-                raise ValueError(f"{name} must be finite numbers >= 0, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be finite numbers >= 0, got {getattr(self, name)}")
         for name in ("cutoff", "noise", "normal_angle"):
             v = getattr(self, name)
             if v is not None and (not math.isfinite(v) or v <= 0):
-                raise ValueError(f"{name} must be a finite number > 0 (or null), got {v}")
+                raise ConfigError(f"{name} must be a finite number > 0 (or null), got {v}")
         if self.max_outer < 1 or self.max_inner < 1:
-            raise ValueError("max_outer and max_inner must be >= 1")
+            raise ConfigError("max_outer and max_inner must be >= 1")
         if self.resolution < 1 or self.history_size < 1 or self.check_samples < 1:
-            raise ValueError("resolution, history_size and check_samples must be >= 1")
+            raise ConfigError("resolution, history_size and check_samples must be >= 1")
         if not 0.0 <= self.sliding <= 1.0:
-            raise ValueError(f"sliding must be in [0, 1], got {self.sliding}")
+            raise ConfigError(f"sliding must be in [0, 1], got {self.sliding}")
         if self.data not in ("surface", "point"):
-            raise ValueError(f"data must be surface or point, got {self.data!r}")
+            raise ConfigError(f"data must be surface or point, got {self.data!r}")
         if self.smoothing_units not in ("relative", "xi"):
-            raise ValueError(f"smoothing_units must be relative or xi, got {self.smoothing_units!r}")
+            raise ConfigError(f"smoothing_units must be relative or xi, got {self.smoothing_units!r}")
         for name in ("robust", "landmark_loss"):
             if getattr(self, name) not in ("none", "huber", "cauchy", "tukey"):
-                raise ValueError(f"{name} must be none, huber, cauchy or tukey, got {getattr(self, name)!r}")
+                raise ConfigError(f"{name} must be none, huber, cauchy or tukey, got {getattr(self, name)!r}")
         for name in ("landmark_radius", "landmark_scale", "robust_scale"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.exclude_boundary not in (True, False, "auto"):
-            raise ValueError(f"exclude_boundary must be true, false or auto, got {self.exclude_boundary!r}")
+            raise ConfigError(f"exclude_boundary must be true, false or auto, got {self.exclude_boundary!r}")
         from ..precondition import KINDS
 
         if self.preconditioner not in KINDS:
-            raise ValueError(f"preconditioner must be one of {', '.join(KINDS)}, got {self.preconditioner!r}")
+            raise ConfigError(f"preconditioner must be one of {', '.join(KINDS)}, got {self.preconditioner!r}")
 
 
 @dataclass

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from .. import errors
-from ..errors import MeshError
+from ..errors import ConfigError, MeshError
 from ..mesh import HermiteMesh
 from .derivatives import DERIV_MULTI, IDX1, host_derivatives
 from .embedded import Embedded, EmbeddedSet
@@ -37,7 +37,7 @@ def _default_residual_tol(host: HermiteMesh) -> float:
 def _locate(host_ref: HermiteMesh, points: Tensor, outside: str, tol: float, residual_tol, elements, xi):
     """(e, ξ) of points: given, or found by :func:`facemorph.projection.embed_points`."""
     if outside not in ("error", "nearest", "extrapolate"):
-        raise ValueError(f"outside must be 'error', 'nearest' or 'extrapolate', got {outside!r}")
+        raise ConfigError(f"outside must be 'error', 'nearest' or 'extrapolate', got {outside!r}")
     N = points.shape[0]
     if elements is None and xi is None:
         try:
@@ -53,7 +53,7 @@ def _locate(host_ref: HermiteMesh, points: Tensor, outside: str, tol: float, res
             torch.as_tensor(emb.inside, device=points.device).bool(),
         )
     if elements is None or xi is None:
-        raise ValueError("give both elements= and xi=, or neither")
+        raise MeshError("give both elements= and xi=, or neither")
     el = torch.as_tensor(elements, device=points.device).long()
     x = torch.as_tensor(xi, dtype=points.dtype, device=points.device)
     if el.shape != (N,) or x.shape != (N, 3):

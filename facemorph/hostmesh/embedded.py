@@ -8,6 +8,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..errors import ConfigError
 from ..mesh import HermiteMesh
 from .derivatives import (
     ORDER,
@@ -84,7 +85,7 @@ class Embedded:
             return apply_matrix(self.matrix, self._mt(), u)
         if method == "direct":
             return self._direct(u)
-        raise ValueError(f"method must be 'matrix' or 'direct', got {method!r}")
+        raise ConfigError(f"method must be 'matrix' or 'direct', got {method!r}")
 
     def _direct(self, u: Tensor) -> Tensor:
         """The X-space chain rule with ∇φ, ∇²φ, ∇³φ (independent of the ξ-space weights of the matrix)."""

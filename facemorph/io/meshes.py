@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import FileFormatError, MeshError, require
+from ..errors import ConfigError, FileFormatError, MeshError, require
 from ..mesh import HermiteMesh
 from .atomic import atomic_write
 
@@ -233,7 +233,7 @@ def volume_sample_points(mesh: HermiteMesh, resolution: int = 2, elements=None) 
     """
     r = int(resolution)
     if r < 1:
-        raise ValueError("resolution must be >= 1")
+        raise ConfigError("resolution must be >= 1")
     els = np.arange(mesh.n_elements) if elements is None else np.asarray(elements, np.int64).reshape(-1)
     grid = mesh.sample_grid(r + 1, include_boundary=True)  # (n, dim), ξ₁ fastest
     el = torch.as_tensor(els, device=mesh.device).repeat_interleave(len(grid))

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import MeshError
+from ..errors import ConfigError, MeshError
 from .parts import Tessellation, face_xi
 
 __all__ = ["external_faces", "face_points", "faces_of", "tessellate"]
@@ -66,7 +66,7 @@ def tessellate(mesh, group: str | None = None, resolution: int = 4, faces: np.nd
     faces = mesh.faces_of(group) if faces is None else np.asarray(faces, np.int64).reshape(-1, 2)
     r = int(resolution)
     if r < 1:
-        raise ValueError("resolution must be >= 1")
+        raise ConfigError("resolution must be >= 1")
     t = torch.linspace(0, 1, r + 1, dtype=mesh.dtype, device=mesh.device)
     gu, gv = torch.meshgrid(t, t, indexing="xy")  # u fastest
     uv = torch.stack([gu.reshape(-1), gv.reshape(-1)], -1)

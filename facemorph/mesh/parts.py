@@ -9,6 +9,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..errors import MeshError
+
 __all__ = ["FACE_NAMES", "FIRST", "InvertedReport", "Marker", "MeshGroup", "Tessellation", "face_xi"]
 
 
@@ -64,7 +66,7 @@ def face_xi(face: int, uv: Tensor) -> Tensor:
     The two free directions keep their order (e.g. face 3, ξ₂ = 0, has ``(u, v) = (ξ₁, ξ₃)``).
     """
     if face not in FACE_NAMES:
-        raise ValueError(f"face number must be 1..6, got {face}")
+        raise MeshError(f"face number must be 1..6, got {face}")
     d, v = divmod(face - 1, 2)
     cols = [uv[..., 0], uv[..., 1]]
     cols.insert(d, torch.full_like(uv[..., 0], float(v)))

@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from .. import hermite
-from ..errors import MeshError
+from ..errors import ConfigError, MeshError
 from ..mesh import HermiteMesh
 
 
@@ -81,6 +81,8 @@ class ElementQuadratic:
 
     def __add__(self, other: ElementQuadratic) -> ElementQuadratic:
         """Sum of two forms (shifts, if any, are folded in first; needs no mesh when neither is shifted)."""
+        # ValueError, not a FacemorphError: the fit builds and adds these forms itself, so either is a bug in
+        # the calling code (a programming assert), never something a user's input or options can cause.
         if self.u0 is not None or other.u0 is not None:
             raise ValueError("add shifted forms via .unshifted(mesh) first")
         if not _same_dofs(self.dofs, other.dofs):
@@ -294,7 +296,7 @@ def robust_weights(distance: Tensor, loss: str = "none", scale: float = 1.0) -> 
     0 outside. Used by the fit's outer loop, so each inner solve stays quadratic in the data.
     """
     if loss not in ROBUST_LOSSES:
-        raise ValueError(f"unknown robust loss {loss!r}; expected one of {ROBUST_LOSSES}")
+        raise ConfigError(f"unknown robust loss {loss!r}; expected one of {ROBUST_LOSSES}")
     r = distance / scale
     if loss == "none":
         return torch.ones_like(r)

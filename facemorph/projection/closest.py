@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import MeshError
+from ..errors import ConfigError, MeshError
 from ..mesh import HermiteMesh
 from .basis import (
     default_tol,
@@ -107,7 +107,7 @@ def project_to_faces(
         (tensor([1.], dtype=torch.float64), tensor([6]), tensor([[0., 0., 1.]], dtype=torch.float64))
     """
     if seed not in ("auto", "kdtree", "brute"):
-        raise ValueError(f"seed must be 'auto', 'kdtree' or 'brute', got {seed!r}")
+        raise ConfigError(f"seed must be 'auto', 'kdtree' or 'brute', got {seed!r}")
     fs = prepare_faces(mesh, group, faces, resolution)
     batch, p, sub, N = flatten_batch(mesh, points)
     tol = default_tol(mesh.dtype) if tol is None else float(tol)

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import MeshError, OutsideHostError
+from ..errors import ConfigError, MeshError, OutsideHostError
 from ..mesh import HermiteMesh
 from .basis import (
     default_tol,
@@ -154,7 +154,7 @@ def embed_points(
         (tensor([1]), tensor([[0.5000, 0.2500, 0.5000]], dtype=torch.float64))
     """
     if outside not in ("error", "nearest", "extrapolate"):
-        raise ValueError(f"outside must be 'error', 'nearest' or 'extrapolate', got {outside!r}")
+        raise ConfigError(f"outside must be 'error', 'nearest' or 'extrapolate', got {outside!r}")
     if mesh.dim != 3:
         raise MeshError(f"embedding needs a volume (3-D) mesh, got dimension {mesh.dim}")
     batch, p, sub, N = flatten_batch(mesh, points)

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import MeshError
+from ..errors import ConfigError, MeshError
 from ..mesh import HermiteMesh
 from .basis import (
     eval_face,
@@ -164,7 +164,7 @@ def prepare_faces(mesh: HermiteMesh, group, faces, resolution: int, grid: bool =
         raise MeshError(f"face elements out of range [0, {mesh.n_elements})")
     r = int(resolution)
     if r < 1:
-        raise ValueError("resolution must be >= 1")
+        raise ConfigError("resolution must be >= 1")
     C = hermite_coefficients(mesh, mesh_subjects(mesh))  # (S, E, 4, 4[, 4], 3)
     Qs = face_coefficients(C, faces, mesh.dim)  # (S, F, 4, 4, 3)
     S, F = Qs.shape[:2]

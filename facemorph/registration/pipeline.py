@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import FacemorphError
+from ..errors import ConfigError, FacemorphError
 from ..io.landmarks import LandmarkError, match_landmarks
 from ..scan import region_mask
 from .icp import icp, model_surface
@@ -83,7 +83,7 @@ class RegistrationOptions:
             if v is None and optional:
                 return
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (strict and v == 0):
-                raise ValueError(f"{name} must be a finite number {'> 0' if strict else '>= 0'}"
+                raise ConfigError(f"{name} must be a finite number {'> 0' if strict else '>= 0'}"
                                  f"{' (or null)' if optional else ''}, got {v!r}")
 
         finite("threshold", self.threshold, True, optional=True)
@@ -94,12 +94,12 @@ class RegistrationOptions:
         for name in ("icp_max_distance", "icp_region_radius"):
             finite(name, getattr(self, name), True)
         if not 0.0 <= self.spread_tol <= 1.0:
-            raise ValueError(f"spread_tol must be in [0, 1], got {self.spread_tol!r}")
+            raise ConfigError(f"spread_tol must be in [0, 1], got {self.spread_tol!r}")
         for name in ("max_hypotheses", "icp_max_iterations", "surface_resolution"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         if self.icp_kernel not in ("tukey", "huber", "none"):
-            raise ValueError(f"icp_kernel must be tukey, huber or none, got {self.icp_kernel!r}")
+            raise ConfigError(f"icp_kernel must be tukey, huber or none, got {self.icp_kernel!r}")
 
 
 def _points_of(scan) -> np.ndarray:

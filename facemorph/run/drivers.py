@@ -236,7 +236,7 @@ def run_many(
     """
     n = len(configs)
     if len(run_dirs) != n:
-        raise ValueError(f"{len(run_dirs)} run directories for {n} configs")
+        raise ConfigError(f"{len(run_dirs)} run directories for {n} configs")
     flags = [resume] * n if isinstance(resume, bool) else list(resume)
     results: list[RunResult | BaseException | None] = [None] * n
     runs: dict[int, ActiveRun] = {}

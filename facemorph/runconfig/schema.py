@@ -9,6 +9,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..errors import ConfigError
 from ..fit import FitOptions
 from ..registration import RegistrationOptions
 
@@ -28,14 +29,14 @@ class SyntheticScan:
 
     def __post_init__(self) -> None:
         if self.points < 1:
-            raise ValueError(f"points must be >= 1, got {self.points}")
+            raise ConfigError(f"points must be >= 1, got {self.points}")
         if self.noise < 0:
-            raise ValueError(f"noise must be >= 0, got {self.noise}")
+            raise ConfigError(f"noise must be >= 0, got {self.noise}")
         for name in ("attachments", "material_points", "muscle_points"):
             if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if min(self.scale) <= 0:
-            raise ValueError(f"scale must be positive, got {list(self.scale)}")
+            raise ConfigError(f"scale must be positive, got {list(self.scale)}")
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,7 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if min(self.shape) < 1:
-            raise ValueError(f"shape must be positive element counts, got {list(self.shape)}")
+            raise ConfigError(f"shape must be positive element counts, got {list(self.shape)}")
 
 
 @dataclass(frozen=True)
@@ -70,7 +71,7 @@ class ScanConfig:
 
     def __post_init__(self) -> None:
         if self.max_points is not None and self.max_points < 1:
-            raise ValueError(f"max_points must be >= 1, got {self.max_points}")
+            raise ConfigError(f"max_points must be >= 1, got {self.max_points}")
 
 
 @dataclass(frozen=True)
@@ -106,9 +107,9 @@ class OutputConfig:
 
     def __post_init__(self) -> None:
         if self.resolution < 1:
-            raise ValueError(f"resolution must be >= 1, got {self.resolution}")
+            raise ConfigError(f"resolution must be >= 1, got {self.resolution}")
         if min(self.window_size) < 16:
-            raise ValueError(f"window_size must be at least 16 x 16 pixels, got {list(self.window_size)}")
+            raise ConfigError(f"window_size must be at least 16 x 16 pixels, got {list(self.window_size)}")
 
 
 @dataclass(frozen=True)
