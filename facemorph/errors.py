@@ -6,12 +6,13 @@ Warnings derive from :class:`UserWarning`. The classes are re-exported where the
 (``facemorph.config.ConfigError``, ``facemorph.fit.FitError``, ...); both names are the same object.
 
 This module imports nothing from facemorph (every other module may import it without a cycle).
+:func:`check_shape` is the shape check behind the package's "must have shape" errors.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Union
 
 if TYPE_CHECKING:  # annotations only: importing the mesh here would be a cycle
     from .mesh import HermiteMesh
@@ -31,6 +32,7 @@ __all__ = [
     "ResourceError",
     "TemplateError",
     "UnitsWarning",
+    "check_shape",
     "require",
 ]
 
@@ -137,6 +139,67 @@ class TemplateError(FacemorphError, ValueError):
 
 class UnitsWarning(UserWarning):
     """A scan's (or landmarks') units were inferred from its size and the coordinates rescaled."""
+
+
+# ------------------------------------------------------------------------------------------------ shape checks
+#: One dimension of a :func:`check_shape` spec: an exact size, a label (any size, shown by name) or ``...``.
+Dim = Union[int, str, type(Ellipsis)]
+
+
+def _spec_text(spec: Sequence[Any]) -> str:
+    parts = ["..." if d is Ellipsis else str(d) for d in spec]
+    return "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
+
+
+def _shape_matches(shape: tuple[int, ...], spec: tuple, nonempty: bool) -> bool:
+    batched = bool(spec) and spec[0] is Ellipsis
+    fixed = spec[1:] if batched else spec
+    if any(d is Ellipsis for d in fixed):
+        raise TypeError(f"check_shape: '...' may only lead a shape spec, got {spec!r}")  # a caller's bug
+    if (len(shape) < len(fixed)) if batched else (len(shape) != len(fixed)):
+        return False
+    tail = shape[len(shape) - len(fixed):]
+    if any(isinstance(d, int) and n != d for n, d in zip(tail, fixed)):
+        return False
+    return not (nonempty and fixed and tail[0] == 0)
+
+
+def check_shape(
+    name: str,
+    value: Any,
+    spec: Sequence[Dim],
+    *,
+    error: type[Exception] = MeshError,
+    nonempty: bool = False,
+    prefix: str = "",
+    suffix: str = "",
+) -> None:
+    """Raise ``error`` when ``value.shape`` does not fit ``spec``; return ``None`` when it does.
+
+    Only ``value.shape`` is read (a tensor, an array, anything with a shape tuple), so the check never
+    synchronizes a device nor copies data. ``spec`` is a tuple of dimensions:
+
+    - an ``int``: exactly that size;
+    - a ``str`` (``"N"``, ``"P"``): any size, the label shown in the message;
+    - ``...`` (only first): any number (zero or more) of leading batch dimensions.
+
+    ``nonempty=True`` also requires the first non-batch dimension to be > 0 (the message says
+    ``with N > 0``). The message is ``{prefix}{name} must have shape {spec}[ with N > 0], got {shape}{suffix}``,
+    e.g. ``check_shape("points", p, (..., "N", 3))`` raises ``MeshError("points must have shape (..., N, 3),
+    got (4, 2)")``.
+
+    Example::
+
+        check_shape("params", params, (..., mesh.n_params, 3))
+        check_shape("vertices", V, ("V", 3), error=TemplateError, nonempty=True)
+    """
+    shape = tuple(value.shape)  # torch.Size or a numpy shape; nothing else is read, so no device sync
+    spec = tuple(spec)
+    if _shape_matches(shape, spec, nonempty):
+        return
+    fixed = spec[1:] if spec and spec[0] is Ellipsis else spec
+    cond = f" with {fixed[0]} > 0" if nonempty and fixed else ""
+    raise error(f"{prefix}{name} must have shape {_spec_text(spec)}{cond}, got {shape}{suffix}")
 
 
 def require(module: str, extra: str, feature: str):

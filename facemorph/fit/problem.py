@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import MeshError
+from ..errors import MeshError, check_shape
 from ..mesh import HermiteMesh, det3, gauss_dx_dxi
 from ..objective import (
     ElementQuadratic,
@@ -267,8 +267,7 @@ def _checked_points(points, weights, dtype, dev) -> list[Tensor]:
     for b, pb in enumerate(points):
         pb = torch.as_tensor(pb, dtype=dtype, device=dev)
         who = f"subject {b}: " if B > 1 else ""
-        if pb.dim() != 2 or pb.shape[1] != 3 or pb.shape[0] == 0:
-            raise MeshError(f"{who}points must have shape (N, 3) with N > 0, got {tuple(pb.shape)}")
+        check_shape("points", pb, ("N", 3), nonempty=True, prefix=who)
         if not bool(torch.isfinite(pb).all()):
             bad = torch.nonzero(~torch.isfinite(pb).all(-1)).reshape(-1)
             raise MeshError(f"{who}{len(bad)} data point(s) are not finite (NaN/inf), first indices {bad[:10].tolist()}")

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from .. import hermite
-from ..errors import MeshError
+from ..errors import MeshError, check_shape
 from ..mesh import HermiteMesh
 
 __all__ = ["DERIV_MULTI", "EXP1", "EXP2", "EXP3", "IDX1", "ORDER", "PARTITIONS", "HostDerivatives",
@@ -202,8 +202,7 @@ def host_params(host_ref: HermiteMesh, host_def: HermiteMesh | Tensor) -> Tensor
         u = host_def
     else:
         raise MeshError(f"a deformed host must be a HermiteMesh or a (..., P, 3) tensor, got {type(host_def).__name__}")
-    if u.dim() < 2 or u.shape[-2:] != (host_ref.n_params, 3):
-        raise MeshError(f"deformed host parameters must have shape (..., {host_ref.n_params}, 3), got {tuple(u.shape)}")
+    check_shape("deformed host parameters", u, (..., host_ref.n_params, 3))
     if u.dtype != host_ref.dtype or u.device != host_ref.device:
         raise MeshError(
             f"deformed host is {u.dtype} on {u.device}, the embedding was built for {host_ref.dtype} on "

@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from .. import hermite
-from ..errors import MeshError
+from ..errors import MeshError, check_shape
 from ..mesh import HermiteMesh
 
 __all__ = ["Rows", "Slave", "TriangleSurface", "as_slave", "point_names"]
@@ -98,8 +98,7 @@ def as_slave(slave: Slave, host_ref: HermiteMesh):
         ref = slave.params.detach()
         return "mesh", slave, ref[torch.as_tensor(rows.pos_rows, device=dev)], rows, ref
     if isinstance(slave, Tensor):
-        if slave.dim() != 2 or slave.shape[-1] != 3:
-            raise MeshError(f"slave points must have shape (N, 3), got {tuple(slave.shape)}")
+        check_shape("slave points", slave, ("N", 3))
         pts = slave.detach().to(dtype=dt, device=dev)
         return "points", slave, pts, _point_rows(len(pts)), pts
     if isinstance(slave, tuple) and len(slave) in (2, 3):

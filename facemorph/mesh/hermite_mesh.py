@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from .. import hermite
-from ..errors import InvertedElementError, MeshError
+from ..errors import InvertedElementError, MeshError, check_shape
 from . import faces as _faces
 from . import matrices as _matrices
 from . import state as _state
@@ -72,8 +72,7 @@ class HermiteMesh:
     ) -> None:
         if not isinstance(params, Tensor):
             params = torch.as_tensor(np.asarray(params), dtype=torch.float64)
-        if params.dim() < 2 or params.shape[-1] != 3:
-            raise MeshError(f"params must have shape (..., P, 3), got {tuple(params.shape)}")
+        check_shape("params", params, (..., "P", 3))
         self.basis = tuple(basis)
         for k in self.basis:
             if k not in hermite.BASIS_KINDS:
@@ -112,11 +111,9 @@ class HermiteMesh:
             np.ones(P, dtype=np.int64) if param_version is None else np.asarray(param_version, dtype=np.int64)
         )
         for name, arr in (("param_node", self.param_node), ("param_label", self.param_label), ("param_version", self.param_version)):
-            if arr.shape != (P,):
-                raise MeshError(f"{name} must have shape ({P},), got {arr.shape}")
+            check_shape(name, arr, (P,))
         self.element_ids = np.arange(1, E + 1, dtype=np.int64) if element_ids is None else np.asarray(element_ids, np.int64)
-        if self.element_ids.shape != (E,):
-            raise MeshError(f"element_ids must have shape ({E},), got {self.element_ids.shape}")
+        check_shape("element_ids", self.element_ids, (E,))
         self.groups: dict[str, MeshGroup] = dict(groups or {})
         self.markers: list[Marker] = list(markers or [])
         self.datapoints = None if datapoints is None else np.asarray(datapoints, dtype=np.float64).reshape(-1, 3)
@@ -172,8 +169,7 @@ class HermiteMesh:
 
     def with_params(self, params: Tensor) -> HermiteMesh:
         """Same topology, new parameters ``(..., P, 3)`` (cheap: topology arrays are shared, not copied)."""
-        if params.shape[-2:] != (self.n_params, 3):
-            raise MeshError(f"params must have shape (..., {self.n_params}, 3), got {tuple(params.shape)}")
+        check_shape("params", params, (..., self.n_params, 3))
         new = object.__new__(HermiteMesh)
         new.__dict__.update(self.__dict__)
         new.params = params

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import MeshError
+from ..errors import MeshError, check_shape
 from ..mesh import HermiteMesh
 
 __all__ = ["default_tol", "eval_cell", "eval_face", "face_blocks", "face_coefficients", "flatten_batch", "h4_orders",
@@ -121,8 +121,7 @@ def flatten_batch(mesh: HermiteMesh, points: Tensor) -> tuple[tuple, Tensor, Ten
     Returns the batch shape, points ``(B*N, 3)``, the mesh subject of every point ``(B*N,)`` and ``N``.
     """
     points = torch.as_tensor(points, dtype=mesh.dtype, device=mesh.device)
-    if points.dim() < 2 or points.shape[-1] != 3:
-        raise MeshError(f"points must have shape (..., N, 3), got {tuple(points.shape)}")
+    check_shape("points", points, (..., "N", 3))
     try:
         batch = tuple(torch.broadcast_shapes(tuple(mesh.batch_shape), tuple(points.shape[:-2])))
     except RuntimeError as exc:

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import FacemorphError, FileFormatError
+from ..errors import FacemorphError, FileFormatError, MeshError, check_shape
 from .similarity import as_tensor, axis_angle, similarity_matrix
 
 
@@ -130,8 +130,7 @@ class Transform:
             M = torch.as_tensor(self.matrix, dtype=points.dtype, device=points.device)
             return points @ M[:3, :3].T + M[:3, 3]
         p = np.asarray(points, dtype=np.float64)
-        if p.shape[-1:] != (3,):
-            raise FacemorphError(f"points must have shape (..., 3), got {p.shape}")
+        check_shape("points", p, (..., 3), error=MeshError)
         return p @ self.linear.T + self.matrix[:3, 3]
 
     def apply_vectors(self, vectors):

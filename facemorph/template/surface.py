@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from ..errors import check_shape
 from .errors import TemplateError
 
 __all__ = ["DEG", "Surface", "cast_rays", "check_surface", "directions"]
@@ -21,10 +22,8 @@ def check_surface(vertices, triangles) -> tuple[np.ndarray, np.ndarray]:
         F = np.asarray(triangles)
     except (TypeError, ValueError) as exc:
         raise TemplateError(f"surface vertices and triangles must be numeric arrays: {exc}") from None
-    if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
-        raise TemplateError(f"surface vertices must have shape (V, 3) with V > 0, got {V.shape}: the surface is empty")
-    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
-        raise TemplateError(f"surface triangles must have shape (T, 3) with T > 0, got {F.shape}: the surface is empty")
+    check_shape("surface vertices", V, ("V", 3), error=TemplateError, nonempty=True, suffix=": the surface is empty")
+    check_shape("surface triangles", F, ("T", 3), error=TemplateError, nonempty=True, suffix=": the surface is empty")
     if not np.issubdtype(F.dtype, np.integer) and (not np.all(np.isfinite(F)) or not np.all(F == np.round(F))):
         raise TemplateError("surface triangles must hold integer vertex indices")
     F = F.astype(np.int64)
