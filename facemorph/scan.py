@@ -27,7 +27,7 @@ downsampling. Open3D is imported inside the functions that use it.
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -251,76 +251,93 @@ def preprocess(
     Raises:
         FacemorphError: a step leaves no points (naming it), landmark cropping without landmarks.
     """
-    o = options
-    report: list[StepReport] = []
     where = scan.path or "scan"
-
-    def step(name: str, new: Scan, detail: str = "") -> Scan:
+    report: list[StepReport] = []
+    for name, run in _enabled_steps(options, landmarks, where):
+        new, detail = run(scan)
         report.append(StepReport(name, scan.n_points, new.n_points, detail))
         log.info("%s: %s", where, report[-1])
         if new.n_points == 0:
             raise FacemorphError(f"{where}: preprocessing step {name!r} removed every point ({detail})")
-        return new
-
-    if o.crop_box is not None:
-        lo, hi = (np.asarray(v, dtype=np.float64).reshape(3) for v in o.crop_box)
-        keep = ((scan.points >= lo) & (scan.points <= hi)).all(axis=1)
-        scan = step("crop_box", scan.select(keep), f"box {lo.tolist()} .. {hi.tolist()}")
-    if o.crop_sphere is not None:
-        c, r = np.asarray(o.crop_sphere[0], dtype=np.float64).reshape(3), float(o.crop_sphere[1])
-        keep = np.linalg.norm(scan.points - c, axis=1) <= r
-        scan = step("crop_sphere", scan.select(keep), f"centre {c.tolist()}, radius {r:g}")
-    if o.landmark_radius is not None:
-        if landmarks is None:
-            raise FacemorphError(f"{where}: landmark_radius cropping needs landmarks")
-        lm = np.stack(list(landmarks.values())) if isinstance(landmarks, Mapping) else np.asarray(landmarks, np.float64)
-        lm = lm.reshape(-1, 3)
-        lm = lm[np.isfinite(lm).all(axis=1)]
-        keep = region_mask(scan.points, lm, o.landmark_radius)
-        scan = step("crop_landmarks", scan.select(keep), f"within {o.landmark_radius:g} mm of {len(lm)} landmarks")
-    if o.boundary_distance is not None:
-        if scan.is_mesh:
-            d = distance_to_boundary(scan.points, scan.faces, o.boundary_distance)
-            nb = len(boundary_edges(scan.faces))
-            keep = ~(d <= o.boundary_distance)
-            scan = step("boundary", scan.select(keep), f"{nb} boundary edges, distance {o.boundary_distance:g} mm")
-        else:
-            keep, nb = _cloud_boundary_keep(scan, o)
-            scan = step("boundary", scan.select(keep), f"{nb} boundary points (Open3D), distance {o.boundary_distance:g} mm")
-    if o.voxel_size is not None:
-        pc = scan.to_open3d()
-        down = pc.voxel_down_sample(float(o.voxel_size))
-        new = Scan(
-            np.asarray(down.points),
-            np.asarray(down.normals) if scan.normals is not None and down.has_normals() else None,
-            np.asarray(down.colors) if scan.colors is not None and down.has_colors() else None,
-            None,
-            scan.path,
-            scan.units,
-            scan.scale,
-        )
-        if new.normals is not None:
-            nn = np.linalg.norm(new.normals, axis=1, keepdims=True)
-            new = new.replace(normals=new.normals / np.where(nn > 0, nn, 1.0))
-        scan = step("voxel", new, f"voxel {o.voxel_size:g} mm" + ("; triangles dropped" if scan.is_mesh else ""))
-    if o.statistical_neighbors is not None:
-        _, idx = scan.to_open3d().remove_statistical_outlier(int(o.statistical_neighbors), float(o.statistical_std_ratio))
-        scan = step(
-            "statistical_outliers",
-            scan.select(np.asarray(idx, dtype=np.int64)),
-            f"k {o.statistical_neighbors}, std ratio {o.statistical_std_ratio:g}",
-        )
-    if o.radius_min_points is not None:
-        _, idx = scan.to_open3d().remove_radius_outlier(int(o.radius_min_points), float(o.radius_radius))
-        scan = step(
-            "radius_outliers",
-            scan.select(np.asarray(idx, dtype=np.int64)),
-            f"at least {o.radius_min_points} neighbours within {o.radius_radius:g} mm",
-        )
-    if o.normals:
-        scan, detail = _normals(scan, o)
-        step("normals", scan, detail)
+        scan = new
     return scan, report
+
+
+def _enabled_steps(o: PreprocessOptions, landmarks, where: str) -> list[tuple[str, Callable[[Scan], tuple[Scan, str]]]]:
+    """The steps ``o`` turns on, in the module notes' order: ``(name, scan -> (new scan, detail))``."""
+    steps = [
+        ("crop_box", o.crop_box is not None, lambda s: _crop_box(s, o)),
+        ("crop_sphere", o.crop_sphere is not None, lambda s: _crop_sphere(s, o)),
+        ("crop_landmarks", o.landmark_radius is not None, lambda s: _crop_landmarks(s, o, landmarks, where)),
+        ("boundary", o.boundary_distance is not None, lambda s: _trim_boundary(s, o)),
+        ("voxel", o.voxel_size is not None, lambda s: _voxel_down(s, o)),
+        ("statistical_outliers", o.statistical_neighbors is not None, lambda s: _statistical_outliers(s, o)),
+        ("radius_outliers", o.radius_min_points is not None, lambda s: _radius_outliers(s, o)),
+        ("normals", bool(o.normals), lambda s: _normals(s, o)),
+    ]
+    return [(name, run) for name, on, run in steps if on]
+
+
+def _crop_box(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    lo, hi = (np.asarray(v, dtype=np.float64).reshape(3) for v in o.crop_box)
+    keep = ((scan.points >= lo) & (scan.points <= hi)).all(axis=1)
+    return scan.select(keep), f"box {lo.tolist()} .. {hi.tolist()}"
+
+
+def _crop_sphere(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    c, r = np.asarray(o.crop_sphere[0], dtype=np.float64).reshape(3), float(o.crop_sphere[1])
+    keep = np.linalg.norm(scan.points - c, axis=1) <= r
+    return scan.select(keep), f"centre {c.tolist()}, radius {r:g}"
+
+
+def _crop_landmarks(scan: Scan, o: PreprocessOptions, landmarks, where: str) -> tuple[Scan, str]:
+    if landmarks is None:
+        raise FacemorphError(f"{where}: landmark_radius cropping needs landmarks")
+    lm = np.stack(list(landmarks.values())) if isinstance(landmarks, Mapping) else np.asarray(landmarks, np.float64)
+    lm = lm.reshape(-1, 3)
+    lm = lm[np.isfinite(lm).all(axis=1)]
+    keep = region_mask(scan.points, lm, o.landmark_radius)
+    return scan.select(keep), f"within {o.landmark_radius:g} mm of {len(lm)} landmarks"
+
+
+def _trim_boundary(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    if scan.is_mesh:
+        d = distance_to_boundary(scan.points, scan.faces, o.boundary_distance)
+        nb = len(boundary_edges(scan.faces))
+        keep = ~(d <= o.boundary_distance)
+        return scan.select(keep), f"{nb} boundary edges, distance {o.boundary_distance:g} mm"
+    keep, nb = _cloud_boundary_keep(scan, o)
+    return scan.select(keep), f"{nb} boundary points (Open3D), distance {o.boundary_distance:g} mm"
+
+
+def _voxel_down(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    pc = scan.to_open3d()
+    down = pc.voxel_down_sample(float(o.voxel_size))
+    new = Scan(
+        np.asarray(down.points),
+        np.asarray(down.normals) if scan.normals is not None and down.has_normals() else None,
+        np.asarray(down.colors) if scan.colors is not None and down.has_colors() else None,
+        None,
+        scan.path,
+        scan.units,
+        scan.scale,
+    )
+    if new.normals is not None:
+        nn = np.linalg.norm(new.normals, axis=1, keepdims=True)
+        new = new.replace(normals=new.normals / np.where(nn > 0, nn, 1.0))
+    return new, f"voxel {o.voxel_size:g} mm" + ("; triangles dropped" if scan.is_mesh else "")
+
+
+def _statistical_outliers(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    _, idx = scan.to_open3d().remove_statistical_outlier(int(o.statistical_neighbors), float(o.statistical_std_ratio))
+    detail = f"k {o.statistical_neighbors}, std ratio {o.statistical_std_ratio:g}"
+    return scan.select(np.asarray(idx, dtype=np.int64)), detail
+
+
+def _radius_outliers(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    _, idx = scan.to_open3d().remove_radius_outlier(int(o.radius_min_points), float(o.radius_radius))
+    detail = f"at least {o.radius_min_points} neighbours within {o.radius_radius:g} mm"
+    return scan.select(np.asarray(idx, dtype=np.int64)), detail
 
 
 def _cloud_boundary_keep(scan: Scan, o: PreprocessOptions) -> tuple[np.ndarray, int]:

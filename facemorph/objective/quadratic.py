@@ -134,7 +134,35 @@ def quadratic_from_points(
         an :class:`ElementQuadratic` with ``scale = 1``: the plain weighted *sum*.
     """
     derivs = [(0,) * mesh.dim] if derivs is None else [tuple(a) for a in derivs]
+    elements, xi, t, w, G = _point_rows(mesh, elements, xi, targets, weights, len(derivs), metric)
     M = len(derivs)
+    batch = elements.shape[:-1]
+    N = elements.shape[-1]
+    E, L = mesh.n_elements, (mesh.n_local if dofs is None else len(dofs))
+    nb = int(np.prod(batch)) if len(batch) else 1
+    eb = elements.reshape(nb, N)
+    xb, tb, wb = xi.reshape(nb, N, -1), t.reshape(nb, N, M, 3), w.reshape(nb, N, M)
+    Gb = None if G is None else G.reshape(nb, N, 3, 3)
+    # With a metric the right-hand side and constant see G t: b = Σ w B ⊗ (G t), c = Σ w tᵀ G t.
+    rhs = tb if Gb is None else (Gb @ tb[:, :, 0, :, None])[:, :, None, :, 0]
+    c = (wb * (tb * rhs).sum(-1)).sum((1, 2))
+    W = 3 * L if Gb is not None else L
+    offs = (torch.arange(nb, device=mesh.device) * E)[:, None]
+    key_all = (eb + offs).reshape(-1)
+    counts = torch.bincount(key_all, minlength=nb * E)
+    n_max = int(counts.max()) if N else 0
+    if N and nb * E * n_max * M <= 4 * nb * N * M + (1 << 16):
+        H, b = _blocks_padded(mesh, derivs, dofs, key_all, counts, n_max, xb, wb, rhs, Gb)
+    else:
+        H, b = _blocks_chunked(mesh, derivs, dofs, eb, offs, xb, wb, rhs, Gb, chunk)
+    return ElementQuadratic(H.reshape(*batch, E, W, W), b.reshape(*batch, E, L, 3), c.reshape(batch), dofs=dofs)
+
+
+def _point_rows(
+    mesh: HermiteMesh, elements, xi, targets, weights, M: int, metric
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
+    """``quadratic_from_points``' inputs as tensors on the mesh's device: elements, xi, targets
+    ``(..., N, M, 3)``, weights ``(..., N, M)`` and the metric (or ``None``), their shapes and values checked."""
     elements = torch.as_tensor(elements, device=mesh.device).long()
     xi = torch.as_tensor(xi, dtype=mesh.dtype, device=mesh.device)
     t = torch.as_tensor(targets, dtype=mesh.dtype, device=mesh.device)
@@ -162,55 +190,56 @@ def quadratic_from_points(
             raise MeshError(f"metric must be (..., N, 3, 3) for position rows, got {tuple(G.shape)} with {M} row kinds")
         if not bool(torch.isfinite(G).all()):
             raise MeshError("metric must be finite (NaN or inf found)")
-    E, L = mesh.n_elements, (mesh.n_local if dofs is None else len(dofs))
-    nb = int(np.prod(batch)) if len(batch) else 1
-    eb = elements.reshape(nb, N)
-    xb, tb, wb = xi.reshape(nb, N, -1), t.reshape(nb, N, M, 3), w.reshape(nb, N, M)
-    Gb = None if G is None else G.reshape(nb, N, 3, 3)
-    # With a metric the right-hand side and constant see G t: b = Σ w B ⊗ (G t), c = Σ w tᵀ G t.
-    rhs = tb if Gb is None else (Gb @ tb[:, :, 0, :, None])[:, :, None, :, 0]
-    c = (wb * (tb * rhs).sum(-1)).sum((1, 2))
-    W = 3 * L if Gb is not None else L
+    return elements, xi, t, w, G
+
+
+def _outer(Bw: Tensor, B: Tensor, g: Tensor | None, L: int) -> Tensor:
+    """``Σ_rows Bwᵀ B`` per leading index (..., R, L) → (..., W, W); with g (..., R, 3, 3) coupled:
+    block (c, d) is Σ_rows g_cd Bwᵀ B, computed for the 6 pairs c ≤ d (g is symmetric)."""
+    if g is None:
+        return Bw.transpose(-1, -2) @ B
+    g6 = g[..., _PAIR_C.to(g.device), _PAIR_D.to(g.device)]  # (..., R, 6)
+    A = (Bw[..., :, None] * g6[..., None, :]).flatten(-2)  # (..., R, L·6): [l, pair]
+    Hr = (A.transpose(-1, -2) @ B).reshape(*A.shape[:-2], L, 6, L)  # [l, pair, m]
+    Hr = Hr[..., _PAIR_OF.reshape(-1).to(g.device), :].reshape(*A.shape[:-2], L, 3, 3, L)  # [l, c, d, m]
+    return Hr.transpose(-1, -2).reshape(*A.shape[:-2], 3 * L, 3 * L)  # [l, c, m, d]
+
+
+def _blocks_padded(mesh, derivs, dofs, key_all, counts, n_max, xb, wb, rhs, Gb) -> tuple[Tensor, Tensor]:
+    """``(H, b)`` ``(nb·E, W, W)``, ``(nb·E, L, 3)`` with the rows grouped by element and padded to the fullest
+    element: H_e = B_eᵀ W B_e as one batched matmul instead of scattering N outer products of size L × L."""
     dev, dt = mesh.device, mesh.dtype
-    offs = (torch.arange(nb, device=dev) * E)[:, None]
-    key_all = (eb + offs).reshape(-1)
-    counts = torch.bincount(key_all, minlength=nb * E)
-    n_max = int(counts.max()) if N else 0
+    nbE, M = len(counts), len(derivs)
+    order = torch.argsort(key_all, stable=True)
+    ks = key_all[order]
+    start = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(len(ks), device=dev) - start[ks]
+    L = mesh.n_local if dofs is None else len(dofs)
+    B = _basis(mesh, xb.reshape(-1, xb.shape[-1])[order], derivs, dofs)  # (nb·N, M, L)
+    Bp = torch.zeros(nbE, n_max, M, L, dtype=dt, device=dev)
+    Bp[ks, slot] = B
+    Wp = torch.zeros(nbE, n_max, M, dtype=dt, device=dev)
+    Wp[ks, slot] = wb.reshape(-1, M)[order]
+    Tp = torch.zeros(nbE, n_max, M, 3, dtype=dt, device=dev)
+    Tp[ks, slot] = rhs.reshape(-1, M, 3)[order]
+    Gp = None
+    if Gb is not None:
+        Gp = torch.zeros(nbE, n_max, 3, 3, dtype=dt, device=dev)
+        Gp[ks, slot] = Gb.reshape(-1, 3, 3)[order]
+    Bf = Bp.reshape(nbE, n_max * M, L)
+    BWf = (Bp * Wp[..., None]).reshape(nbE, n_max * M, L)
+    H = _outer(BWf, Bf, Gp, L)
+    b = BWf.transpose(1, 2) @ Tp.reshape(nbE, n_max * M, 3)
+    return H, b
 
-    def outer(Bw: Tensor, B: Tensor, g: Tensor | None) -> Tensor:
-        """``Σ_rows Bwᵀ B`` per leading index (..., R, L) → (..., W, W); with g (..., R, 3, 3) coupled:
-        block (c, d) is Σ_rows g_cd Bwᵀ B, computed for the 6 pairs c ≤ d (g is symmetric)."""
-        if g is None:
-            return Bw.transpose(-1, -2) @ B
-        g6 = g[..., _PAIR_C.to(g.device), _PAIR_D.to(g.device)]  # (..., R, 6)
-        A = (Bw[..., :, None] * g6[..., None, :]).flatten(-2)  # (..., R, L·6): [l, pair]
-        Hr = (A.transpose(-1, -2) @ B).reshape(*A.shape[:-2], L, 6, L)  # [l, pair, m]
-        Hr = Hr[..., _PAIR_OF.reshape(-1).to(g.device), :].reshape(*A.shape[:-2], L, 3, 3, L)  # [l, c, d, m]
-        return Hr.transpose(-1, -2).reshape(*A.shape[:-2], 3 * L, 3 * L)  # [l, c, m, d]
 
-    if N and nb * E * n_max * M <= 4 * nb * N * M + (1 << 16):
-        # Rows grouped by element and padded to the fullest element: H_e = B_eᵀ W B_e as one batched matmul
-        # instead of scattering N outer products of size L × L.
-        order = torch.argsort(key_all, stable=True)
-        ks = key_all[order]
-        start = torch.cumsum(counts, 0) - counts
-        slot = torch.arange(len(ks), device=dev) - start[ks]
-        B = _basis(mesh, xb.reshape(-1, xb.shape[-1])[order], derivs, dofs)  # (nb·N, M, L)
-        Bp = torch.zeros(nb * E, n_max, M, L, dtype=dt, device=dev)
-        Bp[ks, slot] = B
-        Wp = torch.zeros(nb * E, n_max, M, dtype=dt, device=dev)
-        Wp[ks, slot] = wb.reshape(-1, M)[order]
-        Tp = torch.zeros(nb * E, n_max, M, 3, dtype=dt, device=dev)
-        Tp[ks, slot] = rhs.reshape(-1, M, 3)[order]
-        Gp = None
-        if Gb is not None:
-            Gp = torch.zeros(nb * E, n_max, 3, 3, dtype=dt, device=dev)
-            Gp[ks, slot] = Gb.reshape(-1, 3, 3)[order]
-        Bf = Bp.reshape(nb * E, n_max * M, L)
-        BWf = (Bp * Wp[..., None]).reshape(nb * E, n_max * M, L)
-        H = outer(BWf, Bf, Gp)
-        b = BWf.transpose(1, 2) @ Tp.reshape(nb * E, n_max * M, 3)
-        return ElementQuadratic(H.reshape(*batch, E, W, W), b.reshape(*batch, E, L, 3), c.reshape(batch), dofs=dofs)
+def _blocks_chunked(mesh, derivs, dofs, eb, offs, xb, wb, rhs, Gb, chunk) -> tuple[Tensor, Tensor]:
+    """``(H, b)`` as in :func:`_blocks_padded`, scattering the rows' outer products ``chunk`` points at a time
+    (a ninth as many with a metric): for rows spread so unevenly that padding would cost too much."""
+    dev, dt = mesh.device, mesh.dtype
+    E, L, M = mesh.n_elements, (mesh.n_local if dofs is None else len(dofs)), len(derivs)
+    nb, N = eb.shape
+    W = 3 * L if Gb is not None else L
     H = torch.zeros(nb * E, W, W, dtype=dt, device=dev)
     b = torch.zeros(nb * E, L, 3, dtype=dt, device=dev)
     step = chunk if Gb is None else max(1, chunk // 9)
@@ -219,10 +248,10 @@ def quadratic_from_points(
         Bw = B * wb[:, s : s + step, :, None]
         key = (eb[:, s : s + step] + offs).reshape(-1)
         g = None if Gb is None else Gb[:, s : s + step, None]  # (nb, n, 1, 3, 3)
-        Ho = outer(Bw.reshape(-1, M, L), B.reshape(-1, M, L), None if g is None else g.reshape(-1, 1, 3, 3))
+        Ho = _outer(Bw.reshape(-1, M, L), B.reshape(-1, M, L), None if g is None else g.reshape(-1, 1, 3, 3), L)
         H.index_add_(0, key, Ho)
         b.index_add_(0, key, torch.einsum("bnml,bnmc->bnlc", Bw, rhs[:, s : s + step]).reshape(-1, L, 3))
-    return ElementQuadratic(H.reshape(*batch, E, W, W), b.reshape(*batch, E, L, 3), c.reshape(batch), dofs=dofs)
+    return H, b
 
 
 def gauss_newton_blocks(
