@@ -47,6 +47,7 @@ def _call(fun, x: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
 
 
 
+# Long on purpose: one iteration loop (direction, line search, history update, stopping tests) over shared state.
 def lbfgs(
     fun: Callable[[Tensor], tuple[Tensor, ...]],
     x0: Tensor,

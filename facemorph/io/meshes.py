@@ -116,7 +116,36 @@ def surface_arrays(mesh: HermiteMesh, group: str | None = None, resolution: int 
     face_no = _numpy(tess.faces).astype(np.int64)
     xi = _numpy(tess.xi).astype(np.float64)
 
-    # Topological keys (kind, a, b, c) for every per-face grid vertex.
+    keys = _vertex_keys(mesh, faces, r)
+    _, first, inverse = np.unique(keys.reshape(-1, 4), axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    # Keep the tessellation's order: number merged vertices by their first occurrence.
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    keep = first[order]
+    tri = rank[inverse][tris]
+    good = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
+    tri = tri[good]
+    used = np.zeros(len(keep), dtype=bool)
+    used[tri.reshape(-1)] = True
+    if not used.all():
+        remap = np.cumsum(used) - 1
+        tri = remap[tri]
+        keep = keep[used]
+    return SurfaceArrays(
+        verts[keep],
+        tri.astype(np.int64),
+        elements[keep],
+        mesh.element_ids[elements[keep]],
+        face_no[keep],
+        xi[keep],
+    )
+
+
+def _vertex_keys(mesh: HermiteMesh, faces: np.ndarray, r: int) -> np.ndarray:
+    """``(F, (r + 1)², 4)`` topological keys ``(kind, a, b, c)`` of every per-face grid vertex of ``faces``:
+    vertices with equal keys are one vertex of the surface (a shared node, edge point or face interior)."""
     F, n1 = len(faces), r + 1
     if mesh.dim == 3:
         corner_local = np.stack([mesh.face_nodes(f) for f in range(1, 7)])  # (6, 4), u fastest
@@ -151,31 +180,7 @@ def surface_arrays(mesh: HermiteMesh, group: str | None = None, resolution: int 
     cidx = (iu == r).astype(np.int64) + 2 * (iv == r).astype(np.int64)
     cn = np.take_along_axis(G, cidx, axis=1)
     keys[corner] = np.stack([np.zeros_like(cn[corner]), cn[corner], np.zeros_like(cn[corner]), np.zeros_like(cn[corner])], -1)
-
-    _, first, inverse = np.unique(keys.reshape(-1, 4), axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    # Keep the tessellation's order: number merged vertices by their first occurrence.
-    order = np.argsort(first)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    keep = first[order]
-    tri = rank[inverse][tris]
-    good = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
-    tri = tri[good]
-    used = np.zeros(len(keep), dtype=bool)
-    used[tri.reshape(-1)] = True
-    if not used.all():
-        remap = np.cumsum(used) - 1
-        tri = remap[tri]
-        keep = keep[used]
-    return SurfaceArrays(
-        verts[keep],
-        tri.astype(np.int64),
-        elements[keep],
-        mesh.element_ids[elements[keep]],
-        face_no[keep],
-        xi[keep],
-    )
+    return keys
 
 
 def to_trimesh(mesh: HermiteMesh, group: str | None = None, resolution: int = 4):

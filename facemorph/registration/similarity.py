@@ -173,6 +173,7 @@ def _triples(n: int, max_hypotheses: int, gen: torch.Generator) -> Tensor:
     return keys.argsort(-1)[:, :3]
 
 
+# Over 80 lines for its docstring (35 lines); the code is 48.
 def robust_umeyama(
     src,
     dst,
