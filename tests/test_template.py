@@ -215,7 +215,7 @@ def test_fsaverage_write_read_round_trip(fsaverage, tmp_path):
 
 @pytest.mark.network
 def test_main_writes_fsaverage_model(fsaverage, tmp_path, capsys):
-    from facemorph.template import main
+    from facemorph.cli.template import main
 
     assert main([str(tmp_path / "fs"), "--thickness", "10"]) == 0
     back = FaceModel.read(tmp_path / "fs")

@@ -4,12 +4,11 @@ One template, many subjects: the single-subject run (:func:`facemorph.run.run`) 
 manifest, on a local process pool or a Dask cluster, with a state file (``batch.json``) that makes the batch
 restartable. The batch config, the manifest, the batch directory, reruns, faults and exit codes:
 docs/batch.md. The pipeline, one module a stage: config → manifest → plan → executors (worker) → runner →
-summary; cli is ``facemorph batch``.
+summary; ``facemorph batch`` is :mod:`facemorph.cli.batch`.
 """
 
 from __future__ import annotations
 
-from .cli import cli_batch
 from .config import BatchConfig, load_batch_config, load_run_config
 from .manifest import Subject, read_manifest
 from .plan import STATE_VERSION, Plan, format_plan, plan_batch
@@ -30,7 +29,6 @@ __all__ = [
     "BatchResult",
     "Plan",
     "Subject",
-    "cli_batch",
     "format_plan",
     "load_batch_config",
     "load_run_config",

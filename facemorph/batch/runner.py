@@ -131,9 +131,15 @@ def run_batch(
     overrides: Sequence[str] | Mapping[str, Any] = (),
     *,
     progress: bool = True,
+    report: Callable[[str], None] | None = None,
+    on_round: Callable[[str, dict], None] | None = None,
 ) -> BatchResult:
     """Run a batch (see docs/batch.md): plan it, run every subject that needs it, write ``batch.json``
     after each, then the summary and the population outputs.
+
+    With ``progress`` a bar shows on a terminal; without one (nohup, SLURM) ``report`` gets a line a finished
+    subject and ``on_round(subject id, round record)`` is called in the workers after every round (so it
+    must pickle: a module-level function). The CLI passes both; they print.
 
     Returns:
         :class:`BatchResult` with ``exit_code`` 0 (all done), 4 (partial) or 5 (none done).
@@ -149,14 +155,14 @@ def run_batch(
     lock = DirLock(out / ".batch.lock", "batch")
     blog = _BatchLog(out / "batch.log")
     try:
-        return _execute(plan, progress, lock)
+        return _execute(plan, progress, lock, report, on_round)
     finally:
         blog.close()
         lock.release()  # runs of this batch still going anywhere stop after their current round
 
 
-def _execute(plan: Plan, progress: bool, lock: DirLock) -> BatchResult:
-    b = _Batch(plan, progress, lock)
+def _execute(plan: Plan, progress: bool, lock: DirLock, report=None, on_round=None) -> BatchResult:
+    b = _Batch(plan, progress, lock, report, on_round)
     with _Signals() as signals:
         failure: BaseException | None = None
         try:
@@ -220,7 +226,7 @@ class _Batch:
     """One invocation's bookkeeping: the state it writes (``batch.json``), the groups of subjects in flight on
     the executor, the progress shown; :func:`_execute` drives it."""
 
-    def __init__(self, plan: Plan, progress: bool, lock: DirLock) -> None:
+    def __init__(self, plan: Plan, progress: bool, lock: DirLock, report=None, on_round=None) -> None:
         from tqdm import tqdm
 
         self.plan, self.lock = plan, lock
@@ -236,9 +242,10 @@ class _Batch:
         self.bar = tqdm(total=len(plan.items), initial=len(plan.items) - len(self.todo), desc="batch",
                         unit="subject", file=sys.stderr, disable=None if progress else True, dynamic_ncols=True,
                         leave=False)
-        # Without a terminal (nohup, SLURM, a notebook's !facemorph) a line a round per subject (printed by the
-        # workers, whose stderr is the batch's) and a line a finished subject, instead of the bar.
+        # Without a terminal (nohup, SLURM, a notebook's !facemorph) a line a round per subject (on_round, called
+        # in the workers, whose stderr is the batch's) and a line a finished subject (report), instead of the bar.
         self.lines = bool(progress) and not sys.stderr.isatty()
+        self.report, self.on_round = report, on_round
         self.ran: list[str] = []
         self.interrupted = False
         self.written = False
@@ -274,9 +281,8 @@ class _Batch:
         self.ran.append(sid)
         self.bar.update(1)
         cts = _state_counts(self.subjects)
-        if self.lines:
-            print(f"batch: subject {sid} {r['status']} ({cts['done'] + cts['failed']}/{len(self.plan.items)})",
-                  file=sys.stderr, flush=True)
+        if self.lines and self.report is not None:
+            self.report(f"batch: subject {sid} {r['status']} ({cts['done'] + cts['failed']}/{len(self.plan.items)})")
         self.bar.set_postfix(done=cts["done"], failed=cts["failed"], refresh=False)
 
     def start(self) -> None:
@@ -322,7 +328,7 @@ class _Batch:
         task = {
             "config": self.plan.run_config, "threads": self.bc.threads, "token": self.lock.token,
             "lock_file": str(self.lock.path), "batched": B > 1,
-            "lines": self.lines,
+            "on_round": self.on_round if self.lines else None,
             "subjects": [{"id": it.subject.id, "overrides": it.overrides, "run_dir": str(it.run_dir),
                           "resume": it.action == "resume"} for it in ready],
         }

@@ -83,16 +83,15 @@ def _stopper(lock_file: str | None, token: str) -> Callable[[dict], None]:
     return check
 
 
-def _with_lines(callback: Callable[[dict], None], sid: str | None) -> Callable[[dict], None]:
-    """``callback``, printing each round's line (:func:`facemorph.cli.fit.round_line`) on stderr first when a
-    subject id is given."""
-    if sid is None:
+def _with_lines(callback: Callable[[dict], None], sid: str | None,
+                on_round: Callable[[str, dict], None] | None) -> Callable[[dict], None]:
+    """``callback``, calling ``on_round(sid, rec)`` first (the CLI's: it prints the round's line) when both are
+    given."""
+    if sid is None or on_round is None:
         return callback
 
     def show(rec: dict) -> None:
-        from ..cli.fit import round_line
-
-        print(f"subject {sid}: {round_line(rec)}", file=sys.stderr, flush=True)
+        on_round(sid, rec)
         callback(rec)
 
     return show
@@ -128,7 +127,7 @@ def _run_one(task: dict, s: dict) -> dict:
     from .. import run as run_mod
 
     t0, started = time.perf_counter(), now()
-    stop = _with_lines(_stopper(task.get("lock_file"), task["token"]), s["id"] if task.get("lines") else None)
+    stop = _with_lines(_stopper(task.get("lock_file"), task["token"]), s["id"], task.get("on_round"))
     try:
         try:
             result = run_mod.run(task["config"], s["overrides"], run_dir=s["run_dir"], resume=s["resume"],
@@ -154,7 +153,7 @@ def _run_many(task: dict, subjects: list[dict]) -> list[dict]:
     try:
         configs = [with_overrides(task["config"], s["overrides"]) for s in subjects]
         dirs = [Path(s["run_dir"]) for s in subjects]
-        shown = [_with_lines(stop, s["id"] if task.get("lines") else None) for s in subjects]
+        shown = [_with_lines(stop, s["id"], task.get("on_round")) for s in subjects]
         results = list(run_mod.run_many(configs, dirs, resume=[bool(s["resume"]) for s in subjects],
                                         callback=lambda i, rec: shown[i](rec)))
         if len(results) != len(subjects):

@@ -8,6 +8,22 @@ import argparse
 from .options import COUNT
 
 
+def _stderr_line(line: str) -> None:
+    """A finished subject's line on stderr (``run_batch``'s ``report`` without a terminal)."""
+    import sys
+
+    print(line, file=sys.stderr, flush=True)
+
+
+def subject_round_line(sid: str, rec: dict) -> None:
+    """A round's line on stderr, in the worker (``run_batch``'s ``on_round``; module-level, so it pickles)."""
+    import sys
+
+    from .fit import round_line
+
+    print(f"subject {sid}: {round_line(rec)}", file=sys.stderr, flush=True)
+
+
 def _report(res) -> None:
     """The end-of-batch report: the counts, the summary table, each failure in a line, the population."""
     from ..batch.records import one_line
@@ -37,7 +53,7 @@ def cli_batch(args) -> int:
     if getattr(args, "dry_run", False):
         print(format_plan(plan_batch(args.config, overrides)), end="")
         return 0
-    res = run_batch(args.config, overrides, progress=not quiet)
+    res = run_batch(args.config, overrides, progress=not quiet, report=_stderr_line, on_round=subject_round_line)
     if quiet:
         print(res.output)
     else:

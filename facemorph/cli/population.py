@@ -5,6 +5,13 @@ from __future__ import annotations
 from .options import COUNT, number
 
 
+def _stderr_line(line: str) -> None:
+    """A progress line on stderr (``make_subjects``' ``report`` without a terminal)."""
+    import sys
+
+    print(line, file=sys.stderr, flush=True)
+
+
 def _cmd_population(args) -> int:
     """``facemorph population make|summarize``: a population of subject scans; a batch's population outputs."""
     from .. import population
@@ -12,7 +19,8 @@ def _cmd_population(args) -> int:
     if args.population_command == "make":
         manifest = population.make_subjects(args.output, n=args.subjects, seed=args.seed,
                                             max_points=None if args.max_points == 0 else args.max_points,
-                                            corrupt=tuple(args.corrupt or ()), progress=not getattr(args, "quiet", False))
+                                            corrupt=tuple(args.corrupt or ()), progress=not getattr(args, "quiet", False),
+                                            report=_stderr_line)
         print(f"wrote {manifest} ({args.subjects} subjects; provenance in {manifest.parent / 'subjects.json'})")
         return 0
     s = population.summarize_batch(args.batch_dir, args.output, modes=args.modes, figure=not args.no_figure,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -110,9 +110,9 @@ def _truncate(path: Path) -> dict:
     return {"kind": "truncated binary PLY", "bytes_kept": int(keep), "bytes_full": len(raw)}
 
 
-def _progress(items: Sequence, desc: str, on: bool):
-    """``items``, with a bar on stderr when it is a terminal and a line an item when it is not (nohup,
-    SLURM, a notebook's ``!facemorph``); silent unless ``on``."""
+def _progress(items: Sequence, desc: str, on: bool, report: Callable[[str], None] | None):
+    """``items``, with a bar on stderr when it is a terminal and, when it is not (nohup, SLURM, a notebook's
+    ``!facemorph``), a line an item given to ``report`` (the CLI prints it); silent unless ``on``."""
     import sys
 
     if not on:
@@ -124,8 +124,8 @@ def _progress(items: Sequence, desc: str, on: bool):
         yield from tqdm(items, desc=desc, unit="subject", file=sys.stderr, leave=False, dynamic_ncols=True)
         return
     for k, it in enumerate(items):
-        print(f"{desc}: {k + 1}/{len(items)} {it['id'] if isinstance(it, Mapping) and 'id' in it else ''}".rstrip(),
-              file=sys.stderr, flush=True)
+        if report is not None:
+            report(f"{desc}: {k + 1}/{len(items)} {it['id'] if isinstance(it, Mapping) and 'id' in it else ''}".rstrip())
         yield it
 
 
@@ -138,6 +138,7 @@ def make_subjects(
     corrupt: Sequence[str] = (),
     sources: Sequence[str] | None = None,
     progress: bool = False,
+    report: Callable[[str], None] | None = None,
 ) -> Path:
     """Write ``n`` subjects (scans + landmarks) made from real geometry under known deformations (see
     docs/population.md) into ``out_dir`` and return the manifest ``out_dir/subjects.csv``.
@@ -152,6 +153,7 @@ def make_subjects(
             tests; ``subjects.json`` says so.
         sources: only recipes from these sources (default all of :data:`SOURCES`); subjects are still numbered
             1..n, following the remaining recipes in order.
+        progress: a bar on a terminal; without one, a line a subject given to ``report`` (none if ``None``).
 
     Raises:
         FacemorphError: n < 1, an unknown id in ``corrupt``, an unknown source; the downloads' errors.
@@ -161,7 +163,7 @@ def make_subjects(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     records, frames, descriptions = [], {}, {}
-    for p in _progress(plan, "population", progress):
+    for p in _progress(plan, "population", progress, report):
         src = source_geometry(p["source"])
         frame = face_frame(src.landmarks)
         frames[p["source"]] = {"origin": frame["origin"].tolist(), "axes": frame["axes"].tolist()}

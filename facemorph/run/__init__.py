@@ -3,14 +3,13 @@
 :func:`run` takes a config through model → scan (→ registration) → surface fit → host-mesh transfer →
 outputs and records it in a run directory; :func:`run_many` fits several runs of one template as one batched
 problem. The run directory, rounds and resuming: docs/run.md. One module a stage: model → inputs →
-directory (and its checkpoint) → rounds → outputs and metrics, driven by drivers; cli is ``facemorph fit``'s
-printing part.
+directory (and its checkpoint) → rounds → outputs and metrics, driven by drivers; ``facemorph fit``'s printing
+part is :mod:`facemorph.cli.fit`.
 """
 
 from __future__ import annotations
 
 from ..fit import stop_reason  # the fit's stopping rule, re-exported where runs had it
-from .cli import cli_fit, round_line
 from .directory import CHECKPOINT_VERSION, checkpoint_round
 from .drivers import run, run_many
 from .inputs import Inputs, Truth, prepare
@@ -25,11 +24,9 @@ __all__ = [
     "RunResult",
     "Truth",
     "checkpoint_round",
-    "cli_fit",
     "landmark_markdown",
     "package_versions",
     "prepare",
-    "round_line",
     "run",
     "run_many",
     "shell_face_model",

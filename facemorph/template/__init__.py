@@ -15,7 +15,6 @@ from .build import build_face_model
 from .chart import FaceChart
 from .errors import TemplateError
 from .fsaverage import fsaverage_face_model
-from .fsaverage import main as main  # python -m facemorph.template
 from .landmarks import canonical_landmarks
 from .model import FaceModel
 from .muscles import MUSCLE_NAMES, RingSpec, StrapSpec, muscle_map, muscle_specs

@@ -1,5 +1,5 @@
 """``python -m facemorph.template OUTDIR``: write the fsaverage face model into OUTDIR."""
 
-from .fsaverage import main
+from ..cli.template import main  # the entry point is the CLI's
 
 raise SystemExit(main())

@@ -1,17 +1,16 @@
-"""The face model on MNE's fsaverage head, and ``python -m facemorph.template``."""
+"""The face model on MNE's fsaverage head (``python -m facemorph.template``, :mod:`facemorph.cli.template`,
+writes it)."""
 
 from __future__ import annotations
 
-import json
 import logging
-from collections.abc import Sequence
 
 from ..errors import FacemorphError
 from .build import build_face_model
 from .landmarks import canonical_landmarks
-from .model import FaceModel, jsonable
+from .model import FaceModel
 
-__all__ = ["fsaverage_face_model", "main"]
+__all__ = ["fsaverage_face_model"]
 
 log = logging.getLogger(__package__)  # one logger for the package, named as the module was
 
@@ -48,23 +47,3 @@ def fsaverage_face_model(atlas: bool = True, **kw) -> FaceModel:
             src[k] = "atlas"
     model.info["source"] = "mne fsaverage-head.fif"
     return model
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m facemorph.template OUTDIR``: write the fsaverage face model into OUTDIR."""
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m facemorph.template", description="Write the fsaverage face model.")
-    p.add_argument("outdir", help="output folder (host.exf, muscles/, landmarks.csv, model.json)")
-    p.add_argument("--shape", type=int, nargs=3, default=(10, 8, 2), metavar=("N1", "N2", "N3"))
-    p.add_argument("--thickness", type=float, default=12.0, help="nominal soft-tissue depth in mm")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        model = fsaverage_face_model(shape=tuple(args.shape), thickness=args.thickness)
-    except FacemorphError as exc:
-        print(f"error: {exc}")
-        return 1
-    model.write(args.outdir)
-    print(json.dumps(jsonable(model.summary()), indent=1))
-    return 0
