@@ -8,7 +8,7 @@ in s, so the meshes have analytic derivatives. This module imports torch and num
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch

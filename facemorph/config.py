@@ -8,8 +8,9 @@ import difflib
 import math
 import os
 import typing
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence, TypeVar
+from typing import Any, TypeVar
 
 from .errors import ConfigError, FileFormatError  # ConfigError re-exported: it lived here
 

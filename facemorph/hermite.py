@@ -16,7 +16,7 @@ with :class:`~facemorph.errors.MeshError`, before it gets here).
 from __future__ import annotations
 
 import itertools
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

@@ -8,8 +8,8 @@ recursion's initial matrix. With B = 1 it is plain L-BFGS. Why not ``torch.optim
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 from torch import Tensor

@@ -213,7 +213,7 @@ class DirLock:
         if self.holds():
             self.path.unlink(missing_ok=True)
 
-    def __enter__(self) -> "DirLock":
+    def __enter__(self) -> DirLock:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Callable, Mapping, Sequence, Union
 
 import numpy as np
 import torch
@@ -32,7 +32,7 @@ __all__ = [
     "view_direction",
 ]
 
-PointField = Union[Callable[[Tensor, Tensor], object], np.ndarray, Tensor]
+PointField = Callable[[Tensor, Tensor], object] | np.ndarray | Tensor
 
 
 def _np(x) -> np.ndarray:

@@ -63,7 +63,10 @@ def landmark_report(lm: Landmarks, before: HermiteMesh, after: HermiteMesh, weig
     """Landmark RMS and per-landmark error before and after a fit, and the landmarks the robust loss
     turned down (weight below a tenth of the others' median)."""
     b, a = lm.errors(before), lm.errors(after)
-    rms = lambda d: float(np.sqrt(np.mean(np.square(list(d.values()))))) if d else float("nan")
+
+    def rms(d: dict) -> float:
+        return float(np.sqrt(np.mean(np.square(list(d.values()))))) if d else float("nan")
+
     out = {"names": list(lm.names), "rms_before": rms(b), "rms_after": rms(a),
            "per_landmark": {n: {"before": b[n], "after": a[n]} for n in lm.names}}
     if weights is not None and len(weights):

@@ -7,8 +7,8 @@ from __future__ import annotations
 import math
 import os
 import secrets
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from ..errors import FacemorphError, WriteError
 

@@ -15,8 +15,9 @@ trimesh and pyvista are imported inside the functions that need them.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Callable, Mapping, NamedTuple, Union
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -51,7 +52,7 @@ SURFACE_FORMATS = (".vtp", ".ply", ".obj", ".stl")
 VOLUME_FORMATS = (".vtu",)
 EXPORT_FORMATS = VOLUME_FORMATS + SURFACE_FORMATS
 
-PointData = Mapping[str, Union[Callable[[Tensor, Tensor], object], np.ndarray, Tensor]]
+PointData = Mapping[str, Callable[[Tensor, Tensor], object] | np.ndarray | Tensor]
 
 
 class SurfaceArrays(NamedTuple):

@@ -130,7 +130,7 @@ def fit_rounds(runs: Sequence[ActiveRun], callback: Callable[[int, dict], None] 
         device=runs[act[0]].inp.device, dtype=runs[act[0]].inp.dtype,
         threads=runs[0].cfg.threads,
     )
-    for b, (i, res) in enumerate(zip(act, out)):
+    for i, res in zip(act, out):
         if isinstance(res, FitError):
             res.history = list(runs[i].history)
             errors[i] = res

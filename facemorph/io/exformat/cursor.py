@@ -116,7 +116,7 @@ class Cursor:
         """``n`` integers over any number of lines."""
         out: list[int] = []
         for ln, toks in self._chunks(n, what, "identifiers"):
-            for k, t in enumerate(toks):
+            for t in toks:
                 if not INT.match(t):
                     raise self.error(f"{what}: expected {n} integers, found {len(out)} before {t!r} (wrong value count)", ln)
                 out.append(int(t))
