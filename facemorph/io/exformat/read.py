@@ -54,7 +54,14 @@ def read_ex(path: str | os.PathLike, field: str = "coordinates", elem_path: str 
         FileFormatError: malformed or unsupported content, naming the file, line and reason.
 
     Example:
-        >>> mesh = read_ex("heart.exf")  # doctest: +SKIP
+        >>> import os, tempfile
+        >>> from facemorph.builders import box_mesh
+        >>> from facemorph.io.exformat import write_ex
+        >>> path = os.path.join(tempfile.mkdtemp(), "box.exf")
+        >>> write_ex(box_mesh((2, 1, 1)), path)
+        >>> mesh = read_ex(path)
+        >>> mesh.n_elements, mesh.n_nodes
+        (2, 12)
     """
     p = Path(path)
     files = _legacy_pair(p, elem_path)
