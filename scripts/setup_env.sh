@@ -3,7 +3,7 @@
 #   1. Debian's libusb-1.0-0 (Open3D imports only with it), skipped when already installed or without apt;
 #   2. a virtual environment in .venv (python3.11, else python3), created when missing;
 #   3. torch==2.13.0 FIRST (any other request would download a multi-GB CUDA build), then facemorph itself
-#      with its test extras: pip install -e '.[test]'.
+#      with its test extras, which include the linters (ruff, mypy: pinned in setup.cfg's lint extra): pip install -e '.[test]'.
 # Step 3 is skipped when setup.cfg/pyproject.toml are unchanged since the last successful run and the
 # environment (run from elsewhere) still imports this checkout's facemorph and torch 2.13.0.
 set -euo pipefail
