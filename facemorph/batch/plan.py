@@ -167,7 +167,7 @@ def _inputs(cfg, subject: Subject, cache: dict) -> dict:
             cache[p] = _file_digest(p)
         return cache[p]
 
-    files = {}
+    files: dict[str, str] = {}
     for key, p in input_paths(cfg):
         if key in ("scan.path", "scan.landmarks"):
             continue

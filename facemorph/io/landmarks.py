@@ -217,7 +217,8 @@ def _parse_ljson(p: Path, text: str, naming: str, group: str | None) -> dict:
     version = d.get("version", 2) if isinstance(d, dict) else None
     try:
         if version == 1:  # groups: [{label, landmarks: [{point: [..]}]}]: labels are the groups
-            pts, labels = [], []
+            pts: list = []
+            labels: list = []
             for g in d["groups"]:
                 start = len(pts)
                 pts += [lm["point"] for lm in g["landmarks"]]

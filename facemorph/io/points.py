@@ -34,7 +34,8 @@ def read_points(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]
             raise FileFormatError(p, None, f"expected an (N, 3) or (N, 6) array, got shape {a.shape}")
         pts, nrm = a[:, :3].astype(np.float64), (a[:, 3:].astype(np.float64) if a.shape[1] == 6 else None)
     elif suffix == ".csv":
-        rows, normals = [], []
+        rows: list[list[float]] = []
+        normals: list[list[float]] = []
         ncol = None
         for i, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
             s = line.strip()

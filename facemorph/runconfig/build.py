@@ -29,7 +29,7 @@ def _unknown(dotted: str, names: Sequence[str], where: str) -> ConfigError:
     close = [f"{section}.{c}" if section else c for c in close]
     if not close:  # perhaps a key of another section (fit.outside -> transfer.outside)
         everything = _all_keys()
-        leaves = {}
+        leaves: dict[str, list[str]] = {}
         for k in everything:
             leaves.setdefault(k.rpartition(".")[2], []).append(k)
         for c in difflib.get_close_matches(leaf, list(leaves), n=3, cutoff=0.75):

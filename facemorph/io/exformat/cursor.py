@@ -69,13 +69,16 @@ class Cursor:
         if not self.skip():
             raise self.error(f"unexpected end of file while reading {what} (truncated file?)")
         m = _TOKEN.match(self.lines[self.i], self.c)
+        assert m is not None  # skip() stopped on a non-blank character
         self.c = m.end(1)
         return m.group(1)
 
     def peek_token(self) -> str | None:
         if not self.skip():
             return None
-        return _TOKEN.match(self.lines[self.i], self.c).group(1)
+        m = _TOKEN.match(self.lines[self.i], self.c)
+        assert m is not None  # skip() stopped on a non-blank character
+        return m.group(1)
 
     def _chunks(self, n: int, what: str, noun: str) -> list[tuple[int, list[str]]]:
         """``n`` tokens as (line number, tokens) chunks, a whole line at a time where it holds no more."""

@@ -123,7 +123,8 @@ def read_datapoints(path: str | os.PathLike, field: str | None = None) -> DataPo
     if not fields:
         raise FileFormatError(p, None, f"data points without a coordinate field: expected one of {', '.join(DATA_FIELDS)}, "
                                        f"found {', '.join(sorted(present)) or 'none'}")
-    pts, ids, markers, where = [], [], {}, {}
+    pts, ids, markers = [], [], {}
+    where: dict[str, int] = {}
     for n in nodes:
         xyz = next((v for v in (real3(n, f) for f in fields + [f for f in DATA_FIELDS if f in n.fields]) if v is not None), None)
         if xyz is None:
