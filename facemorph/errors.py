@@ -12,7 +12,8 @@ This module imports nothing from facemorph (every other module may import it wit
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from typing import TYPE_CHECKING, Any, Union
+from types import EllipsisType
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # annotations only: importing the mesh here would be a cycle
     from .mesh import HermiteMesh
@@ -143,7 +144,7 @@ class UnitsWarning(UserWarning):
 
 # ------------------------------------------------------------------------------------------------ shape checks
 #: One dimension of a :func:`check_shape` spec: an exact size, a label (any size, shown by name) or ``...``.
-Dim = Union[int, str, type(Ellipsis)]
+Dim = int | str | EllipsisType
 
 
 def _spec_text(spec: Sequence[Any]) -> str:

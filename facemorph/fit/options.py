@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from ..errors import ConfigError, FitError  # FitError re-exported: it lived here
+from ..errors import ConfigError, FitError  # noqa: F401  (FitError re-exported: it lived here)
 from ..mesh import HermiteMesh
 
 #: Why a fit stopped (``metrics["stop_reason"]``).

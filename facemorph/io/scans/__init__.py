@@ -13,8 +13,18 @@ from .read_mesh import _not_stl, _read_obj, _read_off, _read_ply, _read_stl
 from .scan import CLOUD_SUFFIXES, MESH_SUFFIXES, SCAN_SUFFIXES, Scan
 from .text import _data_lines, _float_rows, _text
 from .units import METRE_BELOW, MICROMETRE_ABOVE, UNIT_SCALES, UnitsWarning, infer_units, log, resolve_units
-from .write import _fmt_rows, _u8, _write_obj, _write_off, _write_pcd, _write_ply, _write_pts, _write_stl, _write_xyz
-from .write import write_scan
+from .write import (
+    _fmt_rows,
+    _u8,
+    _write_obj,
+    _write_off,
+    _write_pcd,
+    _write_ply,
+    _write_pts,
+    _write_stl,
+    _write_xyz,
+    write_scan,
+)
 
 __all__ = [
     "Scan",

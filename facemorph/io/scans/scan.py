@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
@@ -36,10 +35,10 @@ class Scan:
     """
 
     points: np.ndarray
-    normals: Optional[np.ndarray] = None
-    colors: Optional[np.ndarray] = None
-    faces: Optional[np.ndarray] = None
-    path: Optional[str] = None
+    normals: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    faces: np.ndarray | None = None
+    path: str | None = None
     units: str = "mm"
     scale: float = 1.0
 
@@ -80,11 +79,11 @@ class Scan:
         """The bounding-box diagonal (mm)."""
         return float(np.linalg.norm(np.ptp(self.points, axis=0))) if self.n_points else 0.0
 
-    def replace(self, **changes) -> "Scan":
+    def replace(self, **changes) -> Scan:
         """A copy with some fields changed (``dataclasses.replace``)."""
         return dataclasses.replace(self, **changes)
 
-    def select(self, keep: np.ndarray) -> "Scan":
+    def select(self, keep: np.ndarray) -> Scan:
         """The points where ``keep`` (``(N,)`` bool, or indices) holds; triangles whose three vertices are all
         kept survive, renumbered."""
         keep = np.asarray(keep)
