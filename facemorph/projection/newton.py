@@ -80,8 +80,11 @@ def face_newton(Q: Tensor, p: Tensor, uv: Tensor, max_iter: int, tol: float) -> 
         rn = Dn[:, 0, 0] - pp
         fn = 0.5 * (rn * rn).sum(-1)
         dlt = new - w
-        # Near convergence (tiny steps) f is at rounding level: accept the Newton step as it is.
-        ok = (fn <= f0 + 1e-4 * (g * dlt).sum(-1)) | (dlt.abs().amax(-1) <= 1e-9)
+        # Near convergence f is at rounding level, where the Armijo test cannot pass: a step that is tiny, or
+        # a full Newton step of the exact Hessian short enough to be in the quadratic regime (its error is
+        # ~ its square), is accepted as it is.
+        size = dlt.abs().amax(-1)
+        ok = (fn <= f0 + 1e-4 * (g * dlt).sum(-1)) | (size <= 1e-9) | (pd & (size <= quad_tol))
         bad = torch.nonzero(~ok).reshape(-1)
         alpha = torch.ones_like(f0)
         for _ls in range(40):
