@@ -10,7 +10,7 @@ fit:
   beta: [0.01, 0.01, 0.01]
   max_outer: 10            # ICP rounds at most (each one checkpointed; --resume with more continues a run)
   max_inner: 20            # L-BFGS iterations per round
-  tol: 5.0e-3              # stop when the data RMS changes by less than this fraction in a round
+  tol: 5.0e-3              # stop when the data RMS changed (or would change: predicted) by less than this fraction in a round
   decrease_tol: 1.0e-3     # ... or when the predicted remaining decrease is below this fraction of F
   normal_angle: 60.0
   exclude_boundary: auto   # keep points beyond the skin's edge within a few noise widths (docs/design.md)

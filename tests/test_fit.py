@@ -84,7 +84,7 @@ def test_volume_term_matters():
 def test_history_and_result_shape(sag_fit, sag):
     h = sag_fit.history
     assert len(h) == sag_fit.metrics["iterations"] >= 1
-    assert sag_fit.converged and sag_fit.metrics["stop_reason"] in ("decrease", "rms_change", "noise")
+    assert sag_fit.converged and sag_fit.metrics["stop_reason"] in ("decrease", "rms_change", "rms_predicted", "noise")
     for key in ("data", "smoothing", "volume_local", "attachment", "rms", "max", "volume_change_percent", "min_jacobian", "time_s"):
         assert key in h[0]
     assert h[-1]["rms"] < h[0]["rms"] or len(h) == 1
@@ -209,9 +209,10 @@ def test_batched_fit_isolates_a_failing_subject(small_subjects):
     from facemorph.fit import fit_surfaces
 
     mesh, cases = small_subjects
-    # solved tightly (the defaults stop each round at 1e-4 of F): the comparison below is of two solves
+    # solved tightly (the defaults stop each round at 1e-4 of F, and the fit once another round is predicted
+    # to change the RMS by < 0.5 %): the comparison below is of two solves
     opts = FitOptions(volume_local=0.0, attachment_weight=1e4, max_outer=3, max_inner=40, inner_tol=3e-6,
-                      decrease_tol=1e-5)
+                      decrease_tol=1e-5, tol=1e-4)
     ae, axi, at = cases[1].attachments
     outward = (ae, axi, at + 40.0 * at / at.norm(dim=-1, keepdim=True))  # deep points dragged through the skin
     out = fit_surfaces(mesh, [cases[0].points, cases[1].points], opts, attachments=[cases[0].attachments, outward])

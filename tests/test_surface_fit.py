@@ -249,7 +249,7 @@ def test_preconditioners_solve_the_assembled_matrix(small):
 def test_stop_reasons(small):
     mesh, case = small
     r = fit_surface(mesh, case.points, FitOptions(), attachments=case.attachments)
-    assert r.converged and r.metrics["stop_reason"] in ("decrease", "rms_change")
+    assert r.converged and r.metrics["stop_reason"] in ("decrease", "rms_change", "rms_predicted")
     r = fit_surface(mesh, case.points, FitOptions(noise=0.5, decrease_tol=0.0, tol=0.0), attachments=case.attachments)
     assert r.metrics["stop_reason"] == "noise" and r.metrics["rms_final"] <= 0.5
     r = fit_surface(mesh, case.points, FitOptions(max_outer=1, decrease_tol=0.0, tol=0.0), attachments=case.attachments)

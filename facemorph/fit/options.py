@@ -12,6 +12,7 @@ from ..mesh import HermiteMesh
 STOP_REASONS = {
     "decrease": "the predicted remaining decrease fell below decrease_tol",
     "rms_change": "the data RMS changed by less than tol in a round",
+    "rms_predicted": "another round would change the data RMS by less than tol (predicted)",
     "noise": "the data RMS reached the scan's noise level",
     "max_outer": "max_outer rounds were run",
     "stopped": "the caller's on_round hook stopped it (e.g. a run's own round budget)",
@@ -46,7 +47,7 @@ class FitOptions:
     fixed: tuple[str, ...] = ()  # node groups whose parameters are held fixed
     max_outer: int = 10  # ICP rounds at most
     max_inner: int = 20  # L-BFGS iterations per ICP round
-    tol: float = 5e-3  # stop when the data RMS changes by less than this fraction in a round
+    tol: float = 5e-3  # stop when the data RMS changed, or another round is predicted to change it, by less than this fraction
     # stop when the predicted remaining decrease is below this × F after a round: 0.1 % of F is a data RMS
     # change of at most ~0.05 %, ten times under tol (measured on the shells, the box and three real faces)
     decrease_tol: float = 1e-3
@@ -123,12 +124,23 @@ class FitResult:
         return dict(self.metrics)
 
 
-def stop_reason(predicted_decrease: float, rms: float, rms_change: float, opts: FitOptions) -> str | None:
+def predicted_rms_change(predicted_decrease: float, objective: float, data: float) -> float | None:
+    """What another round could still change the data RMS by (relative), predicted: the remaining decrease
+    ``predicted_decrease · objective`` (the round's Gauss–Newton model, relative to the objective) as if it
+    all came off the data term ``data`` (≈ RMS²; δRMS/RMS ≈ δdata / 2 data). None without a data term."""
+    if not (data > 0 and math.isfinite(data)):
+        return None
+    return predicted_decrease * abs(objective) / (2 * data)
+
+
+def stop_reason(predicted_decrease: float, rms: float, rms_change: float, opts: FitOptions,
+                rms_predicted: float | None = None) -> str | None:
     """The ICP stopping rule (:data:`STOP_REASONS`) for a round: ``"decrease"`` when the predicted remaining
     decrease (relative to the objective) is at most ``opts.decrease_tol``, ``"noise"`` when the data RMS (mm)
     has reached ``opts.noise``, ``"rms_change"`` when the data RMS changed by at most ``opts.tol``
-    (relative); None while the fit goes on. Tested in that order. The fit's rounds apply it
-    (:class:`~facemorph.fit.rounds.FitRounds`) and so does a run judging a stored round
+    (relative), ``"rms_predicted"`` when another round is predicted to change it by at most ``opts.tol``
+    (``rms_predicted``: :func:`predicted_rms_change`); None while the fit goes on. Tested in that order. The
+    fit's rounds apply it (:class:`~facemorph.fit.rounds.FitRounds`) and so does a run judging a stored round
     (``facemorph.run.rounds.converged_under``)."""
     if predicted_decrease <= opts.decrease_tol:
         return "decrease"
@@ -136,4 +148,6 @@ def stop_reason(predicted_decrease: float, rms: float, rms_change: float, opts: 
         return "noise"
     if rms_change <= opts.tol:
         return "rms_change"
+    if rms_predicted is not None and rms_predicted <= opts.tol:
+        return "rms_predicted"
     return None

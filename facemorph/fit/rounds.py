@@ -31,7 +31,7 @@ from .data import (
 )
 from .hessian import REFACTOR_FLOPS, _Preconditioners
 from .landmarks import _landmark_form, _landmark_tensors, landmark_report
-from .options import FitError, FitOptions, FitResult, stop_reason
+from .options import FitError, FitOptions, FitResult, predicted_rms_change, stop_reason
 from .problem import _prepare, _Problem
 
 log = logging.getLogger("facemorph.fit")  # the name the fit's log lines have always carried
@@ -351,7 +351,8 @@ class FitRounds:
         rms_prev = end.prev.metrics[b]["rms"]
         rel_change = abs(rms_prev - mb["rms"]) / max(rms_prev, 1e-300)
         predicted = float(end.dec[b]) / max(abs(float(self.start_eval[0][b])), 1e-300)
-        reason = stop_reason(predicted, mb["rms"], rel_change, self.opts)
+        rms_predicted = predicted_rms_change(predicted, sum(tv.values()), tv["data"])
+        reason = stop_reason(predicted, mb["rms"], rel_change, self.opts, rms_predicted)
         rec = {
             "iteration": end.outer + 1,
             **tv,

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..fit import FitError, FitOptions, fit_surfaces, stop_reason
+from ..fit import FitError, FitOptions, fit_surfaces, predicted_rms_change, stop_reason
 from ..io.atomic import json_safe
 from ..mesh import HermiteMesh
 from ..runconfig import RunConfig
@@ -142,6 +142,9 @@ def converged_under(rec: Mapping, opts: FitOptions, stored: bool) -> bool:
     remaining decrease, the noise level, the RMS change); ``stored`` where the record lacks the values."""
     if rec.get("predicted_decrease") is None or rec.get("rms_change") is None:
         return stored
-    if stored and rec.get("stop_reason") not in (None, "decrease", "rms_change", "noise"):
+    if stored and rec.get("stop_reason") not in (None, "decrease", "rms_change", "rms_predicted", "noise"):
         return stored
-    return stop_reason(rec["predicted_decrease"], rec["rms"], rec["rms_change"], opts) is not None
+    rms_predicted = None
+    if rec.get("objective") is not None and rec.get("data") is not None:
+        rms_predicted = predicted_rms_change(rec["predicted_decrease"], rec["objective"], rec["data"])
+    return stop_reason(rec["predicted_decrease"], rec["rms"], rec["rms_change"], opts, rms_predicted) is not None
