@@ -51,7 +51,7 @@ from facemorph.fit import fit_surface, fit_surfaces
 from facemorph.io.exformat import read_ex, write_ex
 from facemorph.io.scans import Scan, read_scan, write_scan
 from facemorph.run import shell_face_model
-from facemorph.synthetic import make_case
+from facemorph.mesh.synthetic import make_case
 
 QUICK = {"subjects": 2, "points": 200, "shape": [4, 3, 1], "rounds": 2, "max_inner": 20}
 BATCH_SIZES = (1, 2, 4, 8)

@@ -3,7 +3,7 @@
 ``sphere_shell_patch`` writes a patch of scaffoldmaker's ``3D Sphere Shell 1`` (tricubic Hermite *with*
 cross derivatives, several elements through the wall), cut out and written by Zinc, with face groups
 ``skin`` (outer wall, ξ₃ = 1) and ``deep`` (ξ₃ = 0). ``shell_case`` puts a known isochoric deformation on
-it (:func:`facemorph.synthetic.twist_bulge_map`: as much tangential skin motion as normal motion) and samples
+it (:func:`facemorph.mesh.synthetic.twist_bulge_map`: as much tangential skin motion as normal motion) and samples
 a noisy scan of the deformed skin that covers exactly the model's skin.
 """
 
@@ -117,8 +117,8 @@ def shell_case(mesh, n_points: int = 3000, noise: float = 0.2, seed: int = 0, n_
                phi=None, group: str = "skin") -> ShellCase:
     """Noisy points area-uniform on the deformed skin of ``mesh`` (they cover exactly the model's skin), and
     material points (``n_material``: in the volume, on the skin) whose truth is ``phi`` (default
-    :func:`facemorph.synthetic.twist_bulge_map`)."""
-    from facemorph.synthetic import sample_surface, twist_bulge_map
+    :func:`facemorph.mesh.synthetic.twist_bulge_map`)."""
+    from facemorph.mesh.synthetic import sample_surface, twist_bulge_map
 
     phi = twist_bulge_map() if phi is None else phi
     g = torch.Generator().manual_seed(seed)

@@ -17,7 +17,7 @@ import platform
 
 import torch
 
-from facemorph.builders import shell_mesh
+from facemorph.mesh.builders import shell_mesh
 from _common import best_time
 
 

@@ -71,9 +71,9 @@ def _sync(device) -> None:
 def _cheek(shape, n_points, threads, device=None):
     import torch
 
-    from facemorph.builders import shell_mesh
+    from facemorph.mesh.builders import shell_mesh
     from facemorph.fit import fit_surface
-    from facemorph.synthetic import make_case
+    from facemorph.mesh.synthetic import make_case
 
     torch.set_num_threads(threads)
     case = make_case("cheek", mesh=shell_mesh(tuple(shape)), n_points=n_points, seed=0)
@@ -117,7 +117,7 @@ def _real(threads, device=None):
 
     from facemorph.fit import fit_surface
     from facemorph.run import prepare
-    from facemorph.runconfig import load_config
+    from facemorph.run.config import load_config
 
     torch.set_num_threads(threads)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

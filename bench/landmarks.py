@@ -31,7 +31,7 @@ _DEG = np.pi / 180
 
 
 def _faces():
-    from facemorph import data
+    from facemorph.io import data
     from facemorph.template import canonical_landmarks
 
     with warnings.catch_warnings():
@@ -61,9 +61,9 @@ def figure(path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from facemorph import data
+    from facemorph.io import data
     from facemorph import template as T
-    from facemorph.landmark_names import MODEL_LANDMARKS
+    from facemorph.template.landmark_names import MODEL_LANDMARKS
     from facemorph.template.frame import choose_frame, point_angles
     from facemorph.template.surface import Surface, cast_rays, check_surface, directions
 

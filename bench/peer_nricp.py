@@ -8,7 +8,7 @@ Prints ONE JSON line ``{"bench": "peer_nricp", "machine": ..., "model": ..., "re
                                [--model auto|fsaverage|shell] [--face james|afm_template|mediapipe_face]
 
 The problem
-    *Scan*: ``facemorph.data.james()``: a real textured face scan (6,393 vertices, mm) and its 68 landmarks,
+    *Scan*: ``facemorph.io.data.james()``: a real textured face scan (6,393 vertices, mm) and its 68 landmarks,
     renamed to iBUG-68 order (``lm00 .. lm67``).
     *Model*: ``facemorph.template.fsaverage_face_model()`` (the MRI-derived fsaverage head of the mne wheel,
     docs/design.md#data-sources; host 10 × 8 × 2 tricubic elements, 80 skin faces, 7 muscles, 11 skin landmarks). Fallback
@@ -18,7 +18,7 @@ The problem
     *Landmarks*: :data:`MODEL_TO_IBUG`, an explicit map from the model's canonical names to James's iBUG
     names; only names both have are used (all 11 of fsaverage's: nasion, pronasale, subnasale, stomion =
     mean of lm62 and lm66, menton, mouth corners, inner and outer eye corners).
-    *Registration*: :func:`facemorph.registration.register` with scale (similarity), robust rejection, no ICP,
+    *Registration*: :func:`facemorph.scan.registration.register` with scale (similarity), robust rejection, no ICP,
     on those landmarks: scan → model (landmarks it rejects are left out of both fits). Everything below is in
     the model's frame (mm).
     *Face region*: the registered scan's vertices whose closest point on the model's skin is not on the
@@ -49,7 +49,7 @@ The methods, each timed (wall clock and process CPU) around the one call that fi
 
 Metrics (one code path for every result):
     ``data_rms`` / ``data_p95`` / ``data_max``: distances of the face-region points to the result's own
-    surface: facemorph's fitted Hermite skin (exact closest points, :func:`facemorph.projection
+    surface: facemorph's fitted Hermite skin (exact closest points, :func:`facemorph.fit.projection
     .project_to_faces`), nricp's deformed triangle mesh (``trimesh.proximity.closest_point``).
     ``data_rms_tri``: for fairness both measured the same way, to a triangle mesh at the same
     ``--resolution`` (facemorph's fitted skin through ``to_trimesh``: the same vertex grid and triangles as
@@ -198,7 +198,7 @@ def shell_case(scan_landmarks: dict) -> FaceCase:
     """Fallback: the builtin shell face model, its landmarks derived from the scan's (see the module notes)."""
     import torch
 
-    from facemorph.projection import project_to_faces
+    from facemorph.fit.projection import project_to_faces
     from facemorph.run import shell_face_model
 
     host, muscles = shell_face_model((8, 6, 1))
@@ -252,7 +252,7 @@ class Problem:
     """Everything both methods get: registered scan, face-region points, template, landmarks."""
 
     case: FaceCase
-    transform: object  # facemorph.registration.Transform, scan -> model
+    transform: object  # facemorph.scan.registration.Transform, scan -> model
     scan: object  # the registered Scan (model frame)
     region: np.ndarray  # (N_scan,) bool: the face region
     keep: np.ndarray  # (N_scan,) bool: the points fitted and measured (the region, or a subset of it)
@@ -271,15 +271,15 @@ class Problem:
 def make_problem(model: str = "auto", resolution: int = 4, crop: float = 25.0, max_points: int = 0,
                  seed: int = 0, face: str = "james") -> Problem:
     """Load the face (James by default) and the model, register, crop the face region, tessellate the
-    template. ``face``: ``james`` (iBUG-68 landmarks, :data:`MODEL_TO_IBUG`) or a face of :mod:`facemorph.data`
+    template. ``face``: ``james`` (iBUG-68 landmarks, :data:`MODEL_TO_IBUG`) or a face of :mod:`facemorph.io.data`
     whose landmarks already carry the model's canonical names (``afm_template``, ``mediapipe_face``)."""
     import torch
     import trimesh
 
-    from facemorph import data
+    from facemorph.io import data
     from facemorph.io.meshes import to_trimesh
-    from facemorph.projection import project_to_faces
-    from facemorph.registration import RegistrationOptions, register
+    from facemorph.fit.projection import project_to_faces
+    from facemorph.scan.registration import RegistrationOptions, register
 
     if face == "james":
         scan, lms = data.james()
@@ -397,7 +397,7 @@ def measure_hermite(prob: Problem, mesh) -> dict:
     import torch
 
     from facemorph.io.meshes import to_trimesh
-    from facemorph.projection import project_to_faces
+    from facemorph.fit.projection import project_to_faces
 
     with torch.no_grad():
         pr = project_to_faces(mesh, torch.as_tensor(prob.points, dtype=mesh.dtype), group=GROUP)
@@ -491,7 +491,7 @@ def main(argv=None) -> None:
     ap.add_argument("--max-outer", type=int, default=FM_OPTIONS["max_outer"], help="facemorph's ICP rounds")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     ap.add_argument("--face", default="james", choices=["james", "afm_template", "mediapipe_face"],
-                    help="the face to fit (facemorph.data; default james)")
+                    help="the face to fit (facemorph.io.data; default james)")
     args = ap.parse_args(argv)
     import torch
     import trimesh

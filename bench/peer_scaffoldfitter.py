@@ -33,7 +33,7 @@ excluded (facemorph first does a tiny warm-up fit so that torch's lazy imports, 
 
 Both fitted meshes are measured by the same code: the fitted scaffoldfitter model is written by Zinc
 (outside the timing, field ``coordinates``) and read back with ``read_ex``; data RMS is the RMS distance of
-all N points to the ``top`` faces (:func:`facemorph.projection.project_to_faces`), volume is
+all N points to the ``top`` faces (:func:`facemorph.fit.projection.project_to_faces`), volume is
 ``HermiteMesh.volume`` (exact Gauss rule), material RMS is against φ.
 
 scaffoldfitter settings (``SF_SETTINGS``; chosen by the sweep ``--sweep`` reruns, on this problem):
@@ -285,7 +285,7 @@ class Problem:
         """Data RMS / max (all points, to ``top``), volume change, material-point RMS, min det J."""
         import torch
 
-        from facemorph.projection import project_to_faces
+        from facemorph.fit.projection import project_to_faces
 
         with torch.no_grad():
             pr = project_to_faces(mesh, torch.as_tensor(self.points, dtype=mesh.dtype), group=self.group)
@@ -308,7 +308,7 @@ class Problem:
 class ShellProblem(Problem):
     """The curved case: a patch of scaffoldmaker's ``3D Sphere Shell 1`` with cross derivatives (6 × 4 × 2
     elements, 840 parameters, outer radius 100 mm, wall 15 mm, written by Zinc; ``bench/cases.py``) under
-    the isochoric twist-and-bulge of :func:`facemorph.synthetic.twist_bulge_map` (as much tangential skin
+    the isochoric twist-and-bulge of :func:`facemorph.mesh.synthetic.twist_bulge_map` (as much tangential skin
     motion as normal, ~5 mm each); ``points`` noisy points area-uniform on the deformed skin, which they
     cover exactly; material points in the volume and on the skin. ``truth_data_rms`` is the RMS distance of
     the points to the exact deformed skin."""
@@ -322,7 +322,7 @@ class ShellProblem(Problem):
         from cases import shell_case, sphere_shell_patch
         from facemorph.io.exformat import read_ex, write_datapoints as fm_write_datapoints, write_ex
         from facemorph.mesh import Marker
-        from facemorph.synthetic import sample_surface
+        from facemorph.mesh.synthetic import sample_surface
 
         os.makedirs(tmp, exist_ok=True)
         self.tmp, self.noise = tmp, noise

@@ -39,7 +39,7 @@ def _case(name: str, seed: int, tmp: str):
     import torch
 
     if name in ("sag", "cheek"):
-        from facemorph.synthetic import make_case
+        from facemorph.mesh.synthetic import make_case
 
         c = make_case(name, n_points=4000, seed=seed + 1)
         truth = c.material_truth()

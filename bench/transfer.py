@@ -5,7 +5,7 @@ Prints ONE JSON line. The host is a face-like thick shell (``shell_mesh``); the 
 labels per node). Reported, in slave nodes per second:
 
 - ``embed``: :func:`facemorph.hostmesh.embed` end to end: the search for (e, ξ) of every slave node
-  (``facemorph.projection.embed_points``) plus building the transfer matrix (also timed on its own with
+  (``facemorph.fit.projection.embed_points``) plus building the transfer matrix (also timed on its own with
   known coordinates: ``build``);
 - ``transfer_direct``: the non-matrix path (host ξ-derivatives to third order at the nodes, ∇φ, ∇²φ, ∇³φ,
   X-space chain rule);
@@ -23,7 +23,7 @@ import platform
 
 import torch
 
-from facemorph.builders import shell_map, shell_mesh, structured_mesh
+from facemorph.mesh.builders import shell_map, shell_mesh, structured_mesh
 from facemorph.hostmesh import embed
 from _common import best_time
 

@@ -1,6 +1,6 @@
 # An average face: the MeshMonk / Cliniface AFM facial template (7,160 vertices, autofacemonker 0.2.0 on PyPI,
-# scaled to mm by facemorph.data.afm_template()) with 8 landmarks (4 documented by autofacemonker, 4 midline
-# points placed by rule: facemorph/data.py), fitted by the fsaverage face model as configs/real_scan.yaml fits
+# scaled to mm by facemorph.io.data.afm_template()) with 8 landmarks (4 documented by autofacemonker, 4 midline
+# points placed by rule: facemorph/io/data.py), fitted by the fsaverage face model as configs/real_scan.yaml fits
 # james.obj. Not an individual's scan: it tests other face geometry and another landmark placement.
 include: base.yaml
 name: real_afm

@@ -1,5 +1,5 @@
 # A real scan: menpo3d's textured face scan james.obj with its 68 landmarks (fetched from PyPI once by
-# facemorph.data.james()), registered to the face model on its landmarks (similarity),
+# facemorph.io.data.james()), registered to the face model on its landmarks (similarity),
 # then fitted (no ICP: it worsened the landmark fit for this pair). The face model is facemorph.template's fsaverage head with embedded muscles; until that
 # module is installed this config stops with exit code 2 and says so, before making a run directory.
 # With your own model and scan instead:

@@ -20,7 +20,7 @@ from .errors import (
 from .fit import FitError, FitOptions, FitResult, fit_surface
 from .hostmesh import Embedded, embed, embed_many
 from .mesh import HermiteMesh, Marker, MeshGroup
-from .projection import Embedding, Projection, embed_points, project_to_faces
+from .fit.projection import Embedding, Projection, embed_points, project_to_faces
 
 __all__ = [
     "__version__",

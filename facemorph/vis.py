@@ -83,7 +83,7 @@ def surface_error_field(mesh: HermiteMesh, points, group: str | None = "skin", k
     """
     from scipy.spatial import cKDTree
 
-    from .projection import project_to_faces
+    from .fit.projection import project_to_faces
 
     pts = torch.as_tensor(points, dtype=mesh.dtype, device=mesh.device)
     with torch.no_grad():
@@ -204,7 +204,7 @@ def skin_error_figure(
     pv, pl = _plotter((w if len(names) == 1 else int(0.8 * w * len(names)), h), shape=(1, len(names)))
     pts = torch.as_tensor(points)
     direction = view_direction(panels[names[0]], group)
-    from .projection import project_to_faces
+    from .fit.projection import project_to_faces
 
     polys, rmss = [], []
     for name in names:

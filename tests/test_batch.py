@@ -26,7 +26,7 @@ from facemorph.cli import main
 from facemorph.io.exformat import read_ex
 from facemorph.io.scans import Scan, write_scan
 from facemorph.run import shell_face_model
-from facemorph.synthetic import make_case
+from facemorph.mesh.synthetic import make_case
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -475,7 +475,7 @@ def test_population_config_loads_as_a_batch_config(tmp_path):
 
 
 def test_manifest_path_overrides_are_relative_to_the_manifest(tmp_path):
-    """Every input-path key of the run config (facemorph.runconfig.PATH_KEYS) that a manifest column sets is
+    """Every input-path key of the run config (facemorph.run.config.PATH_KEYS) that a manifest column sets is
     relative to the manifest: model.landmarks too (the batch's own path-key list once lacked it, so a
     relative one was read against the working directory)."""
     from facemorph.batch import read_manifest
@@ -492,7 +492,7 @@ def test_config_fingerprint_leaves_out_what_it_always_left_out():
     writes and the input paths whose content is hashed, and keeps model.landmarks (as it always did), so an
     earlier batch's done subjects stay done."""
     from facemorph.batch.plan import _fingerprint
-    from facemorph.runconfig import config_from_dict
+    from facemorph.run.config import config_from_dict
 
     fp = _fingerprint(config_from_dict({"model": {"builtin": "shell"}, "scan": {"synthetic": {}}}))
     assert "model.landmarks" in fp and fp["registration.model_landmarks"] == "auto" and "fit.max_outer" in fp

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from facemorph import __version__, cli
-from facemorph.builders import box_mesh, shell_mesh
+from facemorph.mesh.builders import box_mesh, shell_mesh
 from facemorph.io import read_mesh
 from facemorph.io.exformat import write_ex
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import yaml
 
-from facemorph.runconfig import (
+from facemorph.run.config import (
     RunConfig,
     ScanConfig,
     SyntheticScan,

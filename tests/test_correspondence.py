@@ -11,13 +11,13 @@ import pytest
 import torch
 
 from facemorph import MeshError
-from facemorph.builders import shell_mesh
+from facemorph.mesh.builders import shell_mesh
 from facemorph.cli import main
 from facemorph.errors import FileFormatError
 from facemorph.fit import FitOptions, Landmarks, fit_surface
 from facemorph.io.exformat import read_datapoints, write_datapoints, write_ex
 from facemorph.mesh import Marker
-from facemorph.synthetic import make_case, sample_surface
+from facemorph.mesh.synthetic import make_case, sample_surface
 
 
 @pytest.fixture(scope="module")
@@ -204,7 +204,7 @@ def test_landmarks_that_cannot_fix_a_similarity_are_refused_or_refined_by_icp():
     """Four landmarks nearly on a line (eye corners) do not fix the rotation about that line: without a
     surface to refine on, a clear refusal; with one, ICP refines the landmark fit."""
     from facemorph.io.landmarks import LandmarkError
-    from facemorph.registration import RegistrationOptions, register
+    from facemorph.scan.registration import RegistrationOptions, register
 
     eye = {"exo_l": [45.0, 0, 0], "endo_l": [15.0, 0.5, 1.0], "endo_r": [-15.0, 0.4, 1.1], "exo_r": [-45.0, 0.2, 0.0]}
     model = {k: np.asarray(v) for k, v in eye.items()}

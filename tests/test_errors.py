@@ -36,7 +36,7 @@ RE_EXPORTS = [
     ("facemorph", "OutsideHostError"),
     ("facemorph", "FitError"),
     ("facemorph.config", "ConfigError"),
-    ("facemorph.runconfig", "ConfigError"),
+    ("facemorph.run.config", "ConfigError"),
     ("facemorph.resources", "ResourceError"),
     ("facemorph.fit", "FitError"),
     ("facemorph.fit.options", "FitError"),
@@ -44,7 +44,7 @@ RE_EXPORTS = [
     ("facemorph.population.stats", "PopulationError"),
     ("facemorph.io.scans", "UnitsWarning"),
     ("facemorph.io.landmarks", "LandmarkError"),
-    ("facemorph.registration", "LandmarkError"),
+    ("facemorph.scan.registration", "LandmarkError"),
     ("facemorph.template", "TemplateError"),
     ("facemorph.template.errors", "TemplateError"),
 ]
@@ -53,14 +53,14 @@ RE_EXPORTS = [
 #: ``hermite.py`` is the basis kernel, whose callers check user input first (with MeshError);
 #: ``ElementQuadratic.__add__`` is only used by the fit's own code. Add to this list only with such a reason.
 ALLOWED_VALUE_ERRORS = {
-    ("hermite.py", 'raise ValueError(f"derivative order must be >= 0, got {order}")'),
-    ("hermite.py", 'raise ValueError(f"unknown basis kind {kind!r}; expected one of {sorted(BASIS_KINDS)}")'),
-    ("hermite.py", 'raise ValueError(f"xi has last dimension {xi.shape[-1]}, expected {d} for basis {basis}")'),
-    ("hermite.py", 'raise ValueError(f"derivative multi-index {tuple(a)} has length {len(a)}, expected {d}")'),
-    ("hermite.py", 'raise ValueError(f"only 1, 2 or 3 dimensions are supported, got {len(f)}")'),
-    ("hermite.py", 'raise ValueError(f"Gauss rule needs n >= 1 points, got {n}")'),
-    ("objective/quadratic.py", 'raise ValueError("add shifted forms via .unshifted(mesh) first")'),
-    ("objective/quadratic.py", 'raise ValueError("forms over different local DOFs do not add")'),
+    ("mesh/hermite.py", 'raise ValueError(f"derivative order must be >= 0, got {order}")'),
+    ("mesh/hermite.py", 'raise ValueError(f"unknown basis kind {kind!r}; expected one of {sorted(BASIS_KINDS)}")'),
+    ("mesh/hermite.py", 'raise ValueError(f"xi has last dimension {xi.shape[-1]}, expected {d} for basis {basis}")'),
+    ("mesh/hermite.py", 'raise ValueError(f"derivative multi-index {tuple(a)} has length {len(a)}, expected {d}")'),
+    ("mesh/hermite.py", 'raise ValueError(f"only 1, 2 or 3 dimensions are supported, got {len(f)}")'),
+    ("mesh/hermite.py", 'raise ValueError(f"Gauss rule needs n >= 1 points, got {n}")'),
+    ("fit/objective/quadratic.py", 'raise ValueError("add shifted forms via .unshifted(mesh) first")'),
+    ("fit/objective/quadratic.py", 'raise ValueError("forms over different local DOFs do not add")'),
 }
 
 
@@ -185,7 +185,7 @@ def test_check_shape_error_class_and_no_data_read():
 
 def test_check_shape_messages_used_by_the_package():
     """Messages that callers (and the tests) match on, as the package now raises them."""
-    from facemorph.builders import box_mesh
+    from facemorph.mesh.builders import box_mesh
 
     m = box_mesh((1, 1, 1))
     with pytest.raises(MeshError, match=rf"^params must have shape \(\.\.\., {m.n_params}, 3\), got \(2, 3\)$"):

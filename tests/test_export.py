@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from facemorph import FileFormatError, MeshError, MissingDependencyError
-from facemorph.builders import box_mesh, shell_mesh, structured_mesh
+from facemorph.mesh.builders import box_mesh, shell_mesh, structured_mesh
 from facemorph.io import meshes
 from facemorph.io.meshes import export, surface_arrays, to_pyvista_surface, to_trimesh, to_unstructured_grid
 

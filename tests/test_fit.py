@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from facemorph import MeshError
-from facemorph.builders import shell_mesh
+from facemorph.mesh.builders import shell_mesh
 from facemorph.fit import FitError, FitOptions, FitResult, fit_surface, free_rows
-from facemorph.synthetic import make_case
+from facemorph.mesh.synthetic import make_case
 
 
 def _material_rms(case):
@@ -147,7 +147,7 @@ def test_rounds_from_initial_parameters_equal_one_multi_round_fit():
     what makes a resumed run end where an uninterrupted one does. Within one call the second round's
     projection is seeded by the first's (``start=``), in the resumed call from the tessellation; both are
     exact, so the rounds agree to rounding once the inner solves converge (here: full preconditioner)."""
-    from facemorph.builders import shell_mesh
+    from facemorph.mesh.builders import shell_mesh
 
     case = make_case("sag", shell_mesh((4, 3, 1)), n_points=1500, seed=3, n_attachments=15)
     opts = dict(max_outer=2, max_inner=100, tol=0.0, decrease_tol=0.0)  # two rounds, whatever they gain
@@ -165,7 +165,7 @@ def test_rounds_from_initial_parameters_equal_one_multi_round_fit():
 # ------------------------------------------------------------------------------------- batched fitting
 @pytest.fixture(scope="module")
 def small_subjects():
-    from facemorph.builders import shell_mesh
+    from facemorph.mesh.builders import shell_mesh
 
     mesh = shell_mesh((4, 3, 1))
     cases = [make_case("sag", mesh, n_points=800 + 150 * i, seed=10 + i, n_attachments=10 + 5 * i) for i in range(2)]
@@ -223,7 +223,7 @@ def test_batched_fit_isolates_a_failing_subject(small_subjects):
     # Without the volume term (volume_local=0, needed to fold elements) the interior is left to the weak
     # smoothing alone and rounding differences of the batched kernels move it (0.8 mm); the skin agrees.
     skin = make_case("sag", mesh, n_points=500, seed=0).points
-    from facemorph.projection import project_to_faces
+    from facemorph.fit.projection import project_to_faces
 
     d0, d1 = (project_to_faces(r.mesh, skin, "skin").distance for r in (out[0], alone))
     assert float((d0 - d1).pow(2).mean().sqrt()) <= 3e-3  # measured 6e-4 mm RMS, 1.1e-2 max
@@ -233,7 +233,7 @@ def test_batched_fit_isolates_a_failing_subject(small_subjects):
 
 def test_batched_lbfgs_line_searches_are_per_subject():
     """Two quadratics of very different scale: each converges as it does alone (one shared step would not)."""
-    from facemorph.lbfgs import lbfgs
+    from facemorph.fit.lbfgs import lbfgs
 
     g = torch.Generator().manual_seed(0)
     n = 12
@@ -256,7 +256,7 @@ def test_batched_lbfgs_line_searches_are_per_subject():
 def test_lbfgs_first_step_one_is_the_newton_step_of_a_preconditioned_quadratic():
     """With an identity Hessian (what the fit's preconditioning aims at) ``first_step=1`` lands on the
     minimum with one evaluation after the start; torch's rule min(1, 1/‖g‖₁) starts far shorter."""
-    from facemorph.lbfgs import lbfgs
+    from facemorph.fit.lbfgs import lbfgs
 
     b = torch.linspace(-3, 5, 40, dtype=torch.float64)[None]
 
@@ -273,7 +273,7 @@ def test_lbfgs_first_step_one_is_the_newton_step_of_a_preconditioned_quadratic()
 def test_lbfgs_refuses_a_jump_into_a_fold_but_not_a_crossing_at_its_edge():
     """A trial beyond the feasibility boundary (m ≤ 0) is refused from a sound point (m > 0.05) and allowed
     from near the boundary, so the search neither jumps into a fold nor stalls in front of one."""
-    from facemorph.lbfgs import lbfgs
+    from facemorph.fit.lbfgs import lbfgs
 
     def fun(x):
         return ((x - 3) ** 2).sum(-1), 2 * (x - 3), 1 - x[:, 0] / 2  # m ≤ 0 beyond x = 2
@@ -288,8 +288,8 @@ def test_lbfgs_refuses_a_jump_into_a_fold_but_not_a_crossing_at_its_edge():
 def test_forms_over_live_local_dofs_equal_the_full_ones(monkeypatch):
     """A mesh without cross derivatives (as scaffoldmaker writes) has half of its tricubic local DOFs mapped
     with coefficient 0; the fit builds its forms over the live ones only, with the same result."""
-    from facemorph import hermite
-    from facemorph.builders import shell_mesh
+    from facemorph.mesh import hermite
+    from facemorph.mesh.builders import shell_mesh
     from facemorph.mesh import HermiteMesh
 
     m = shell_mesh((4, 3, 1))

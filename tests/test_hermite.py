@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from facemorph import hermite
+from facemorph.mesh import hermite
 
 
 def _xi(n, d=1, dtype=torch.float64, seed=0):

@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 import torch
 
-from facemorph import MeshError, hermite
-from facemorph.builders import box_mesh, shell_mesh, structured_mesh
+from facemorph import MeshError
+from facemorph.mesh import hermite
+from facemorph.mesh.builders import box_mesh, shell_mesh, structured_mesh
 from facemorph.hostmesh import TriangleSurface, deformation_derivatives, embed, embed_many
 from facemorph.mesh import HermiteMesh
 
@@ -144,7 +145,7 @@ def make_slave(shape, version=False):
 
 
 def inverse_map(host: HermiteMesh, X, el, xi, iters=8):
-    """Naive inverse map for tests, independent of facemorph.projection: Newton for x(el, ξ) = X from the
+    """Naive inverse map for tests, independent of facemorph.fit.projection: Newton for x(el, ξ) = X from the
     guess ``xi`` in the given elements (the points lie near the guesses, inside those elements)."""
     d = [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)]
     xi = xi.clone()
@@ -579,7 +580,7 @@ def test_error_bad_deformed_host():
 
 # ------------------------------------------------------------------------------------------ search
 def test_embed_by_search_and_embed_many():
-    """embed() finding (e, ξ) itself (facemorph.projection.embed_points) gives the known-coordinate
+    """embed() finding (e, ξ) itself (facemorph.fit.projection.embed_points) gives the known-coordinate
     result; embed_many embeds several named slaves in one search."""
     host, moved = make_host(), make_host("gauss")
     slave, el, xi = make_slave((3, 2, 2), version=True)
@@ -610,8 +611,8 @@ def test_full_transfer_vs_first_order_on_the_puffing_cheek_case():
     """The paper's puffing-cheek case: a muscle-like slave inside the cheek of the face patch, the host
     deformed by the exactly volume-preserving cheek bulge. Against the true deformed slave (the composed map's
     exact derivatives), the full transfer is closer than the first-order rule (paper eq. 5–6 only)."""
-    from facemorph.builders import shell_map, structured_mesh
-    from facemorph.synthetic import cheek_map
+    from facemorph.mesh.builders import shell_map, structured_mesh
+    from facemorph.mesh.synthetic import cheek_map
 
     shell = shell_map()
     bulge = cheek_map()

@@ -159,7 +159,7 @@ def test_name_maps_and_matching(tmp_path):
 
 def test_material_point_landmarks(tmp_path):
     """Model landmarks as (element, ξ) material points: a CSV and EX markers, evaluated on the mesh."""
-    from facemorph.builders import shell_mesh
+    from facemorph.mesh.builders import shell_mesh
     from facemorph.io.exformat import read_ex, write_ex
     from facemorph.mesh import Marker
 

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from facemorph import HermiteMesh, InvertedElementError, MeshError, hermite
-from facemorph.builders import box_mesh, hermite_from_hexahedra, shell_mesh, shell_volume, structured_mesh
+from facemorph import HermiteMesh, InvertedElementError, MeshError
+from facemorph.mesh import hermite
+from facemorph.mesh.builders import box_mesh, hermite_from_hexahedra, shell_mesh, shell_volume, structured_mesh
 
 
 def _rand_points(mesh, n, seed=0):

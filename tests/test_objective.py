@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from facemorph import MeshError
-from facemorph.builders import box_mesh, shell_mesh
-from facemorph.objective import (
+from facemorph.mesh.builders import box_mesh, shell_mesh
+from facemorph.fit.objective import (
     data_term,
     global_volume_penalty,
     local_volume_penalty,

@@ -14,7 +14,7 @@ import torch
 
 from facemorph import cli
 from facemorph import population as pop
-from facemorph.builders import shell_mesh
+from facemorph.mesh.builders import shell_mesh
 from facemorph.errors import FileFormatError
 from facemorph.io.exformat import read_ex, write_ex
 from facemorph.io.landmarks import read_landmarks
@@ -371,7 +371,7 @@ def real_batch(tmp_path_factory):
 
 def _real_runs(root: Path) -> None:
     from facemorph.run import run
-    from facemorph.runconfig import config_from_dict
+    from facemorph.run.config import config_from_dict
 
     for i, case in enumerate(["sag", "cheek", "sag"]):
         cfg = config_from_dict({

@@ -1,4 +1,4 @@
-"""Closest-point projection onto face groups and embedding of points in a host (facemorph.projection).
+"""Closest-point projection onto face groups and embedding of points in a host (facemorph.fit.projection).
 
 References are independent of the module under test: a dense brute-force search over a fine face grid
 (``HermiteMesh.face_points`` / ``evaluate``, scipy KD-tree) polished per candidate by a naive projected
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from facemorph.builders import box_mesh, shell_map, shell_mesh, structured_mesh
+from facemorph.mesh.builders import box_mesh, shell_map, shell_mesh, structured_mesh
 from facemorph.errors import MeshError, OutsideHostError
 from facemorph.mesh import face_xi
-from facemorph.projection import embed_points, hermite_coefficients, project_to_faces
+from facemorph.fit.projection import embed_points, hermite_coefficients, project_to_faces
 
 F64 = torch.float64
 
@@ -144,7 +144,7 @@ def test_coefficients_reproduce_evaluate(basis):
     g = torch.Generator().manual_seed(1)
     el = torch.randint(0, m.n_elements, (50,), generator=g)
     xi = torch.rand(50, 3, generator=g, dtype=F64)
-    from facemorph.hermite import hermite_1d
+    from facemorph.mesh.hermite import hermite_1d
 
     B = [hermite_1d(xi[:, d]).reshape(50, 4) for d in range(3)]
     x = torch.einsum("nabcx,na,nb,nc->nx", C[el], *B)

@@ -1,4 +1,4 @@
-"""Two more real face surfaces with landmarks (``facemorph.data.afm_template`` and ``mediapipe_face``, both
+"""Two more real face surfaces with landmarks (``facemorph.io.data.afm_template`` and ``mediapipe_face``, both
 average-face templates fetched from PyPI once): their landmark vertices sit where the anatomy says, and the
 fsaverage face model fits each to the issue's targets (skin RMS <= 1 mm, landmark RMS <= 2 mm, converged),
 also with one scan landmark moved 15 mm (rejected by the registration, the others still within the bound)."""
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from facemorph import data
+from facemorph.io import data
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -75,7 +75,7 @@ def test_the_landmark_vertices_land_where_they_should(face):
     assert (lms["subnasale"] - lms["stomion"]) @ f > 0
     # the eye corners above the nose tip above the mouth corners
     assert (lms["endocanthion_left"] - lms["pronasale"]) @ u > 15 and (lms["pronasale"] - lms["cheilion_left"]) @ u > 15
-    # the ruled vertices are what facemorph.data's placement rules give
+    # the ruled vertices are what facemorph.io.data's placement rules give
     ruled = data.face_frame_rules(scan.points, lms, scan.points[ls])
     assert ruled == {k: ids[k] for k in ruled}
 

@@ -59,7 +59,7 @@ def test_the_registered_scan_is_written_for_zinc_and_paraview(real_run):
 
 
 def test_a_scan_landmark_moved_15_mm_is_turned_down_and_the_others_land(real_run, tmp_path):
-    from facemorph import data
+    from facemorph.io import data
     from facemorph.io.landmarks import write_landmarks
 
     _, m0 = real_run
@@ -79,7 +79,7 @@ def test_a_scan_landmark_moved_15_mm_is_turned_down_and_the_others_land(real_run
 def test_landmarks_that_do_not_correspond_are_refused_before_the_fit(tmp_path, capsys):
     """james's landmarks named in their file's order (not iBUG-68's): the best similarity leaves them 0.8 of
     their spread apart. Refused with the worst named, exit 2, no run directory (the fit inverted elements)."""
-    from facemorph import data
+    from facemorph.io import data
     from facemorph.io.landmarks import write_landmarks
 
     _, lms = data.james(ibug=False)
@@ -96,7 +96,7 @@ def test_a_sparse_scan_does_not_fold_the_face_model():
     near it, folded 26 elements (exit 3). A round that folds is now redone with a strict boundary."""
     from facemorph.fit import fit_surface
     from facemorph.run import prepare
-    from facemorph.runconfig import load_config
+    from facemorph.run.config import load_config
 
     cfg = load_config(CONFIG)
     inp = prepare(cfg)

@@ -20,7 +20,7 @@ import torch
 from facemorph.errors import FacemorphError
 from facemorph.io.landmarks import LandmarkError, write_landmarks
 from facemorph.io.scans import Scan, write_scan
-from facemorph.registration import (
+from facemorph.scan.registration import (
     IBUG68_RIGID,
     RegistrationOptions,
     Transform,
@@ -253,7 +253,7 @@ def test_transform_apply_inverse_compose_json(rng, tmp_path):
 def test_transform_applies_to_scan_trimesh_and_hermite_mesh(rng):
     import trimesh
 
-    from facemorph.builders import shell_mesh
+    from facemorph.mesh.builders import shell_mesh
 
     T = Transform.from_similarity(1.3, random_rotation(rng), np.array([5.0, -3.0, 40.0]))
     sph = trimesh.creation.icosphere(2, radius=50.0)
@@ -302,14 +302,14 @@ def test_icp_refines_a_perturbed_alignment(rng):
 # ---------------------------------------------------------------------------------------------- real data
 @pytest.fixture(scope="module")
 def james():
-    from facemorph import data
+    from facemorph.io import data
 
     return data.james()
 
 
 @pytest.fixture(scope="module")
 def mean_face():
-    from facemorph import data
+    from facemorph.io import data
 
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
@@ -355,7 +355,7 @@ def test_james_to_mean_face(james, mean_face):
     assert 200 < tmpl.bbox_diagonal() < 500  # mm, after the µm -> mm scaling
     plain = register(scan, lms, tl, options=RegistrationOptions(robust=False, icp=False))
     robust = register(scan, lms, tl, options=RegistrationOptions(icp=False))
-    from facemorph import data
+    from facemorph.io import data
 
     # Paired in the file's index order (no JAMES_TO_IBUG68) the landmarks do not correspond: refused, unless
     # the check is turned off (max_rms_ratio 0) to measure how far off they are.
@@ -424,7 +424,7 @@ def test_cli_register_end_to_end(tmp_path, rng):
 
 def test_cli_register_hermite_markers(tmp_path, rng):
     """An EX model with markers as the model landmarks (material points evaluated on the mesh)."""
-    from facemorph.builders import shell_mesh
+    from facemorph.mesh.builders import shell_mesh
     from facemorph.io.exformat import write_ex
     from facemorph.mesh import Marker
 

@@ -19,7 +19,7 @@ from facemorph.cli import main
 from facemorph.config import ConfigError
 from facemorph.io.exformat import read_ex, write_ex
 from facemorph.run import run, shell_face_model
-from facemorph.runconfig import config_from_dict, dump_config, load_config
+from facemorph.run.config import config_from_dict, dump_config, load_config
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 DEMO = CONFIGS / "demo.yaml"
@@ -323,7 +323,7 @@ def test_run_from_mesh_files(tmp_path):
         write_ex(m, tmp_path / "model" / "muscles" / f"{name}.exf")
     # Segmented muscle data (here: points on the reference zygomaticus itself, so its initial RMS is 0).
     from facemorph.io.points import write_points
-    from facemorph.synthetic import sample_surface
+    from facemorph.mesh.synthetic import sample_surface
 
     seg, _, _ = sample_surface(muscles["zygomaticus"], None, 300, generator=torch.Generator().manual_seed(0))
     write_points(seg.numpy(), tmp_path / "model" / "zyg_data.csv")
@@ -370,11 +370,11 @@ def test_synthetic_scale_makes_another_subject():
 def test_registration_attach_pulls_model_landmarks_to_the_scan():
     """registration.attach: shared landmarks become skin material points pulled to the (registered) scan's;
     those the registration rejected stay out."""
-    from facemorph.builders import shell_mesh
-    from facemorph.registration import Transform
+    from facemorph.mesh.builders import shell_mesh
+    from facemorph.scan.registration import Transform
     from facemorph.run.inputs import _landmarks
     from facemorph.run.model import Model as _Model
-    from facemorph.runconfig import config_from_dict
+    from facemorph.run.config import config_from_dict
 
     host = shell_mesh((4, 3, 1))
     t = host.tessellate("skin", 2)

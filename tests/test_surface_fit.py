@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from facemorph import MeshError
-from facemorph.builders import shell_mesh
+from facemorph.mesh.builders import shell_mesh
 from facemorph.fit import FitOptions, _data_blocks, _metric, _prepare, fit_surface
-from facemorph.objective import (
+from facemorph.fit.objective import (
     gauss_newton_blocks,
     length_scale,
     quadratic_from_points,
@@ -19,8 +19,8 @@ from facemorph.objective import (
     through_thickness_term,
     volume_smoothing_term,
 )
-from facemorph.projection import SurfaceTracker, project_to_faces
-from facemorph.synthetic import make_case
+from facemorph.fit.projection import SurfaceTracker, project_to_faces
+from facemorph.mesh.synthetic import make_case
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +138,7 @@ def test_through_thickness_term_equals_direct_quadrature_and_ignores_in_wall_mot
     tt = through_thickness_term(mesh, 0.7, 2, length=ell)
     u = _perturbed(mesh, 0.2, 4)
     # direct: (1/V) Σ_e ∫ 0.7 ℓ² ‖∂Δx/∂ξ₃ / h₃,e‖² |det J| dξ by a 5-point rule, h₃,e the mean ‖∂X/∂ξ₃‖
-    from facemorph import hermite
+    from facemorph.mesh import hermite
 
     pts, w = hermite.gauss_rule(3, 5, torch.float64)
     total, V = 0.0, 0.0
@@ -164,7 +164,7 @@ def test_relative_smoothing_is_the_same_for_any_unit_and_refinement():
     """Dimensionless weights: the same displacement field on a mesh in millimetres and in metres, and on a
     mesh refined twice, costs the same (to the discretisation error)."""
     phi = lambda X: X + torch.stack([0.02 * X[..., 2], 0.03 * torch.sin(X[..., 0] / 30.0) * 10, 0.01 * X[..., 0]], -1)  # noqa: E731
-    from facemorph.builders import shell_map, structured_mesh
+    from facemorph.mesh.builders import shell_map, structured_mesh
 
     def energy(shape, scale):
         base = shell_mesh(shape)
@@ -222,7 +222,7 @@ def test_point_to_point_and_point_to_surface_end_at_the_same_minimum(small):
 def test_preconditioners_solve_the_assembled_matrix(small):
     """Banded Cholesky, SuperLU and dense Cholesky all apply H⁻¹ (to float32 precision); the assembled
     matrix equals Mᵀ blockdiag(H_e) M built from the sparse DOF matrix; node blocks give a positive map."""
-    from facemorph.precondition import BandedCholesky, DenseCholesky, HessianPattern, NodeBlocks, SparseLU
+    from facemorph.fit.precondition import BandedCholesky, DenseCholesky, HessianPattern, NodeBlocks, SparseLU
 
     mesh, case = small
     free = torch.arange(mesh.n_params)

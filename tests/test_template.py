@@ -2,7 +2,7 @@
 and closed surfaces, muscles inside the continuum, file round trips, and bad input.
 
 Measures are independent of the builder: distances to the input triangles (trimesh), closest points on
-the host's face groups (facemorph.projection), inside/outside tests against the closed head (trimesh's
+the host's face groups (facemorph.fit.projection), inside/outside tests against the closed head (trimesh's
 signed distance), and embedding with facemorph.hostmesh.
 """
 
@@ -20,7 +20,7 @@ import trimesh
 from facemorph import FacemorphError
 from facemorph.hostmesh import embed
 from facemorph.io.exformat import read_ex
-from facemorph.projection import project_to_faces
+from facemorph.fit.projection import project_to_faces
 from facemorph.template import (
     MUSCLE_NAMES,
     FaceModel,
@@ -71,7 +71,7 @@ def check_model(model: FaceModel) -> None:
 # ============================================================================================ fsaverage
 @pytest.fixture(scope="module")
 def fsaverage():
-    from facemorph.data import fsaverage_head
+    from facemorph.io.data import fsaverage_head
     from facemorph.template import fsaverage_face_model
 
     head = fsaverage_head()
@@ -187,7 +187,7 @@ def test_fsaverage_write_read_round_trip(fsaverage, tmp_path):
     assert all(np.array_equal(a[k], b[k]) for k in a)
     # The chart comes back too: it rebuilds the same host.
     assert back.chart is not None
-    from facemorph.builders import structured_mesh
+    from facemorph.mesh.builders import structured_mesh
 
     rebuilt = structured_mesh(back.chart.phi, (10, 8, 2))
     torch.testing.assert_close(rebuilt.params, model.host.params, rtol=0, atol=1e-9)
@@ -230,7 +230,7 @@ def test_model_landmarks_from_a_user_file_place_the_model(fsaverage, tmp_path):
 
     from facemorph.io.landmarks import write_landmarks
     from facemorph.run.model import load_model as _load_model
-    from facemorph.runconfig import load_config
+    from facemorph.run.config import load_config
 
     _, default = fsaverage
     pos0 = default.landmark_positions()
@@ -261,7 +261,7 @@ def test_model_landmarks_from_a_user_file_place_the_model(fsaverage, tmp_path):
 @pytest.mark.network
 def test_real_open_face_scan_with_ibug_landmarks():
     """menpo3d's james.obj: an open, textured face scan with holes, and its 68 iBUG landmarks."""
-    from facemorph.data import james
+    from facemorph.io.data import james
 
     scan, lms = james()
     model = build_face_model(scan.points, scan.faces, landmarks=lms)
@@ -417,7 +417,7 @@ def test_swapped_left_right_landmarks():
 def test_fsaverage_landmarks_fall_back_to_proportions_without_the_mean_face(monkeypatch, caplog):
     """The atlas landmarks need menpo3d's mean face (fetched from PyPI); without it the model is built with
     its landmarks from proportions, and says so once."""
-    from facemorph import data
+    from facemorph.io import data
     from facemorph.errors import FacemorphError
     from facemorph.template import fsaverage_face_model
 

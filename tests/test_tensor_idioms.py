@@ -9,7 +9,7 @@ import io
 import pytest
 import torch
 
-from facemorph.builders import shell_mesh
+from facemorph.mesh.builders import shell_mesh
 from facemorph.errors import FacemorphError
 
 
@@ -57,7 +57,7 @@ def test_detach_clone_and_save_load_under_weights_only(mesh):
 
 def test_the_fit_keeps_the_input_dtype(mesh):
     from facemorph.fit import fit_surface
-    from facemorph.synthetic import make_case
+    from facemorph.mesh.synthetic import make_case
 
     case = make_case("sag", mesh, n_points=600, seed=3, n_attachments=8)
     m32 = mesh.float()
@@ -69,7 +69,7 @@ def test_the_fit_keeps_the_input_dtype(mesh):
 
 
 def test_compile_fullgraph_equals_eager(mesh):
-    from facemorph.objective import reference_jacobians, smoothing_term, volume_terms
+    from facemorph.fit.objective import reference_jacobians, smoothing_term, volume_terms
 
     el = torch.tensor([0, 2, 5])
     xi = torch.rand(3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))

@@ -15,7 +15,7 @@ from facemorph import vis  # noqa: E402
 from facemorph.fit import FitOptions, fit_surface  # noqa: E402
 from facemorph.hostmesh import embed_many  # noqa: E402
 from facemorph.run import shell_face_model  # noqa: E402
-from facemorph.synthetic import make_case, sample_surface  # noqa: E402
+from facemorph.mesh.synthetic import make_case, sample_surface  # noqa: E402
 
 
 def _picture(path, min_bytes: int = 15_000) -> np.ndarray:
@@ -50,7 +50,7 @@ def test_surface_error_field_measures_distance_to_the_surface(fitted):
     tess = host.tessellate("skin", 3)
     assert np.nanmax(field(tess.elements, tess.xi)) < 1e-6
     # Points 1 mm out along the normal: an error of 1 mm everywhere inside the group.
-    from facemorph.projection import project_to_faces
+    from facemorph.fit.projection import project_to_faces
 
     n = project_to_faces(host, pts, group="skin").normal
     field = vis.surface_error_field(host, pts + n, "skin")

@@ -37,7 +37,7 @@ def cli_fit(args) -> int:
     from tqdm import tqdm
 
     from ..run.drivers import run
-    from ..runconfig import load_config
+    from ..run.config import load_config
 
     overrides = list(args.overrides or ())
     if getattr(args, "threads", None) is not None:

@@ -39,7 +39,7 @@ def _fit_surface_landmarks(args, mesh, group: str, data_markers: dict):
 
     from ..fit import Landmarks
     from ..io.landmarks import read_landmarks
-    from ..projection import project_to_faces
+    from ..fit.projection import project_to_faces
 
     scan = read_landmarks(args.landmarks) if args.landmarks else dict(data_markers)
     if not scan:

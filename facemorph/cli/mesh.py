@@ -63,7 +63,7 @@ def _cmd_convert(args) -> int:
 
 
 def _cmd_example(args) -> int:
-    from .. import builders
+    from ..mesh import builders
     from ..resources import check_memory, mesh_memory
 
     files.check_output(args.output)
@@ -83,7 +83,7 @@ def _cmd_example(args) -> int:
 def _cmd_synthetic(args) -> int:
     """``facemorph synthetic``: a noisy skin scan of a known, exactly volume-preserving deformation."""
     from ..io.points import write_points
-    from ..synthetic import make_case
+    from ..mesh.synthetic import make_case
 
     files.check_output(args.output, (".npy", ".csv"))
     mesh = files.read(args.mesh, args.field)

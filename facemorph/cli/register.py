@@ -30,7 +30,7 @@ def _read_model(args):
 
 
 def _options(args):
-    from ..registration import RegistrationOptions
+    from ..scan.registration import RegistrationOptions
 
     return RegistrationOptions(
         scale=args.scale, robust=args.robust, threshold=args.threshold, icp=args.icp,
@@ -43,7 +43,7 @@ def _cmd_register(args) -> int:
     """``facemorph register``: scan + landmarks -> a scan -> model similarity in JSON (and the moved scan)."""
     from ..io.landmarks import read_landmarks, read_name_map
     from ..io.scans import SCAN_SUFFIXES, read_scan, write_scan
-    from ..registration import register
+    from ..scan.registration import register
 
     files.check_output(args.output, (".json",))
     if args.apply:

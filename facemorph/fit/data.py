@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from ..errors import MeshError
-from ..objective import ElementQuadratic, quadratic_from_points, robust_weights
+from .objective import ElementQuadratic, quadratic_from_points, robust_weights
 from .landmarks import _landmark_form, _landmark_value
 from .options import FitOptions
 from .problem import _per_subject_mean, _Problem, _take
@@ -19,7 +19,7 @@ from .problem import _per_subject_mean, _Problem, _take
 
 def projection_metrics(proj, weights: Tensor | None = None) -> dict:
     """RMS / max / mean of projection distances over the points used (weight > 0); ``proj`` is a
-    :class:`~facemorph.projection.Projection` or its ``distance`` tensor."""
+    :class:`~facemorph.fit.projection.Projection` or its ``distance`` tensor."""
     d = proj if isinstance(proj, Tensor) else proj.distance
     use = torch.ones_like(d, dtype=torch.bool) if weights is None else weights > 0
     du = d[use]
@@ -125,11 +125,11 @@ def _metric(proj, sliding: float) -> Tensor:
 # ---------------------------------------------------------------------------------------------- one round
 class _SurfaceData:
     """The point-to-surface data term of one round: the points' weights are the round's; their closest
-    points are renewed at every evaluation (:class:`~facemorph.projection.SurfaceTracker`, from the last
+    points are renewed at every evaluation (:class:`~facemorph.fit.projection.SurfaceTracker`, from the last
     ones)."""
 
     def __init__(self, prob: _Problem, proj, w: Tensor) -> None:
-        from ..projection import SurfaceTracker
+        from .projection import SurfaceTracker
 
         self.prob, self.w = prob, w
         self.wsum = w.sum(-1).clamp_min(1e-300)
@@ -186,7 +186,7 @@ def _data_blocks(prob: _Problem, proj, w: Tensor, data=None) -> Tensor:
     ``data="surface"``."""
     if prob.opts.data == "point":
         return 2 * (data if isinstance(data, ElementQuadratic) else _data_form(prob, proj, w)).coupled_hessian()
-    from ..objective import gauss_newton_blocks
+    from .objective import gauss_newton_blocks
 
     H = gauss_newton_blocks(prob.ref, proj.elements, proj.xi, _projector_vectors(proj), w, prob.live)
     H = H * (2 / w.sum(-1).clamp_min(1e-300))[:, None, None, None]
@@ -230,7 +230,7 @@ class _Round:
 def _measure(prob: _Problem, u: Tensor, previous: _Round | None = None) -> _Round:
     """Project the data onto the fitting faces exactly, weigh them, summarise (``previous``: the round
     before, whose projection seeds the Newton solves: the same minima, found in fewer steps)."""
-    from ..projection import project_to_faces
+    from .projection import project_to_faces
 
     with torch.no_grad():
         mesh = prob.ref.with_params(u)

@@ -112,7 +112,7 @@ def fit_surfaces(
     parameters): one projection, one objective evaluation and one inner solver call serve all subjects.
 
     Subjects are independent: each has its own data weights, attachment points, preconditioner, L-BFGS
-    history and line search (:mod:`facemorph.lbfgs`), stopping test and failure checks. A subject that
+    history and line search (:mod:`facemorph.fit.lbfgs`), stopping test and failure checks. A subject that
     converges or fails is held fixed while the others go on; a failure (divergence, inverted elements) is
     returned in its place as a :class:`FitError` and does not stop the others.
 
@@ -125,7 +125,7 @@ def fit_surfaces(
     unless the problem is large and cores are free; ``None``: the current settings), restored after.
     ``progress``: a progress bar of the rounds (``tqdm.auto``). ``on_round(b, record, params, projection)``:
     called after each subject's round with the parameters ``(P, 3)`` it ended at and the exact projection of
-    its points there (a dict of :class:`~facemorph.projection.Projection`'s fields, ``N`` rows each); True
+    its points there (a dict of :class:`~facemorph.fit.projection.Projection`'s fields, ``N`` rows each); True
     stops that subject (a batch of runs checkpoints every round there and stops each at its own round
     budget). ``initial_projection``: per subject, that projection for its ``initial`` parameters: the fit then
     starts from it instead of projecting afresh, and goes on exactly as the fit that checkpointed it would

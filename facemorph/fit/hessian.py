@@ -1,5 +1,5 @@
 """The round's Gauss–Newton Hessian as a preconditioner: the volume terms' coupled blocks and one
-factorization per subject (:mod:`facemorph.precondition`)."""
+factorization per subject (:mod:`facemorph.fit.precondition`)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from ..mesh import HermiteMesh, gauss_dx_dxi
-from ..objective import reference_jacobians
+from .objective import reference_jacobians
 
 if TYPE_CHECKING:
     from .problem import _Problem
@@ -43,7 +43,7 @@ def _volume_gauss_newton(ref: HermiteMesh, u: Tensor, k_local: float, k_global: 
     coupled (the incompressible motions, e.g. stretch in x with contraction in y, live in that coupling),
     by the ``order``-point Gauss rule (default :data:`GN_ORDER`). The global term's coupling between
     elements is dropped (its element-local part is kept): this is a preconditioner, not the Hessian.
-    ``reference``: :func:`~facemorph.objective.reference_jacobians` of ``ref`` at that order, if at hand;
+    ``reference``: :func:`~facemorph.fit.objective.reference_jacobians` of ``ref`` at that order, if at hand;
     ``dtype``: the blocks' precision (the products are formed in it)."""
     order = GN_ORDER if order is None else order
     J0, gw, V0 = reference_jacobians(ref, order) if reference is None else reference
@@ -65,7 +65,7 @@ class _Preconditioners:
     """One factorization per subject of the round's Gauss–Newton Hessian; ``apply`` acts on ``(B, n)``.
 
     The blocks are assembled in float32 on the CPU: the factor is a preconditioner (L-BFGS corrects its
-    errors), it is factored in float32 (:class:`~facemorph.precondition.BandedCholesky`), and the products
+    errors), it is factored in float32 (:class:`~facemorph.fit.precondition.BandedCholesky`), and the products
     of the volume term's rows, the largest part of its cost, run twice as fast."""
 
     def __init__(self, prob: _Problem, u: Tensor, data_blocks: Tensor, active: Tensor) -> None:
@@ -76,7 +76,7 @@ class _Preconditioners:
 
     def update(self, prob: _Problem, u: Tensor, data_blocks: Tensor, which: Tensor) -> None:
         """Refactor the subjects ``which`` at ``u`` (the others keep theirs)."""
-        from ..precondition import factor
+        from .precondition import factor
 
         dt = torch.float32 if prob.ref.device.type == "cpu" else prob.ref.dtype
         for b in range(prob.B):

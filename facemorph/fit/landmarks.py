@@ -12,7 +12,7 @@ from torch import Tensor
 
 from ..errors import MeshError
 from ..mesh import HermiteMesh
-from ..objective import ElementQuadratic, quadratic_from_points, robust_weights
+from .objective import ElementQuadratic, quadratic_from_points, robust_weights
 from .problem import _per_subject_mean
 
 if TYPE_CHECKING:
@@ -152,7 +152,7 @@ class _LandmarkTerm:
 
     def add_hessian(self, prob: _Problem, H: Tensor) -> Tensor:
         """``H`` ``(B, E, 3L, 3L)`` plus the term's Hessian (2 Σ w Bᵀ B per coordinate) in its elements."""
-        from ..objective import _basis
+        from .objective import _basis
 
         B_ = self.el.shape[0]
         Bs = _basis(prob.ref, self.xi.reshape(-1, 3), [(0, 0, 0)], prob.live)[:, 0].to(H)  # (B·K, L)

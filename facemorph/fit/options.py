@@ -24,7 +24,7 @@ class FitOptions:
     """Settings of :func:`fit_surface`.
 
     Weights are dimensionless (``smoothing_units="relative"``, the default): every prior is measured against
-    the data term (mm²) through the model's length scale ℓ (:func:`facemorph.objective.length_scale`: the
+    the data term (mm²) through the model's length scale ℓ (:func:`facemorph.fit.objective.length_scale`: the
     tissue's mean thickness under the fitted faces), so one value serves any element size and unit. With
     ``smoothing_units="xi"`` the smoothing weights are the paper's (mm² per unit ξ) and the volume weights
     are in mm².
@@ -66,7 +66,7 @@ class FitOptions:
     history_size: int = 20
     divergence_factor: float = 1e3  # objective above this × its initial value means divergence
     check_samples: int = 6  # per-direction samples for the inverted-element check
-    preconditioner: str = "auto"  # auto | banded | sparse | dense | node (facemorph.precondition)
+    preconditioner: str = "auto"  # auto | banded | sparse | dense | node (facemorph.fit.precondition)
 
     def __post_init__(self) -> None:
         for name in ("volume_global", "volume_local", "volume_smoothing", "through_thickness", "displacement",
@@ -100,7 +100,7 @@ class FitOptions:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.exclude_boundary not in (True, False, "auto"):
             raise ConfigError(f"exclude_boundary must be true, false or auto, got {self.exclude_boundary!r}")
-        from ..precondition import KINDS
+        from .precondition import KINDS
 
         if self.preconditioner not in KINDS:
             raise ConfigError(f"preconditioner must be one of {', '.join(KINDS)}, got {self.preconditioner!r}")

@@ -12,7 +12,7 @@ from torch import Tensor
 
 from ..errors import MeshError, check_shape
 from ..mesh import HermiteMesh, det3, gauss_dx_dxi
-from ..objective import (
+from .objective import (
     ElementQuadratic,
     length_scale,
     quadratic_from_points,
@@ -89,7 +89,7 @@ class _Problem:
     quad: ElementQuadratic  # smoothing (+ attachments), unshifted, (B,)-batched when there are attachments
     attach: ElementQuadratic | None
     smooth: ElementQuadratic
-    pattern: object  # facemorph.precondition.HessianPattern
+    pattern: object  # facemorph.fit.precondition.HessianPattern
     length: float
     k_local: float
     k_global: float
@@ -106,7 +106,7 @@ class _Problem:
     def __post_init__(self) -> None:
         H = self.quad.coupled_hessian() * (2 * self.quad.scale)
         self.quad_blocks = H if H.dim() == 4 else H[None]
-        from .. import hermite
+        from ..mesh import hermite
 
         self.node_rows = torch.nonzero(torch.as_tensor(self.ref.param_label, device=self.free.device) == 0).reshape(-1)
         self.value_rows = torch.nonzero(torch.as_tensor(self.ref.param_label, device=self.free.device)[self.free] == 0
@@ -187,7 +187,7 @@ def _pattern(ref: HermiteMesh, free: Tensor, live: Tensor | None):
     """The Hessian pattern of a template's free unknowns, kept for the last few templates (a batch, a bench
     or a notebook fits one template many times; the pattern and its band ordering depend on the topology
     only)."""
-    from ..precondition import HessianPattern
+    from .precondition import HessianPattern
 
     key = (ref.dof_index.cpu().numpy().tobytes(), ref.dof_coef.cpu().numpy().tobytes(), free.cpu().numpy().tobytes(),
            None if live is None else live.cpu().numpy().tobytes(), str(ref.device), str(ref.dtype))
@@ -308,7 +308,7 @@ def _smoothing(ref: HermiteMesh, faces: np.ndarray, opts: FitOptions, live, leng
         smooth = smooth + through_thickness_term(ref, opts.through_thickness, int(dirs[0]), length=length,
                                                  dofs=live).unshifted(ref)
     if opts.displacement:
-        from ..objective import displacement_term
+        from .objective import displacement_term
 
         smooth = smooth + displacement_term(ref, opts.displacement, dofs=live).unshifted(ref)
     return smooth

@@ -12,9 +12,9 @@ import torch
 from torch import Tensor
 
 from ..errors import MeshError
-from ..lbfgs import lbfgs
-from ..objective import ElementQuadratic, volume_terms
-from ..precondition import cost
+from .lbfgs import lbfgs
+from .objective import ElementQuadratic, volume_terms
+from .precondition import cost
 from .data import (
     _data_blocks,
     _data_form,
@@ -38,7 +38,7 @@ log = logging.getLogger("facemorph.fit")  # the name the fit's log lines have al
 
 
 def _objective_fn(prob: _Problem, data):
-    """``fun(x) -> (F, ∇F[, min J/J₀])`` over the free unknowns ``x`` ``(B, n)``, for :func:`~facemorph.lbfgs.lbfgs`."""
+    """``fun(x) -> (F, ∇F[, min J/J₀])`` over the free unknowns ``x`` ``(B, n)``, for :func:`~facemorph.fit.lbfgs.lbfgs`."""
 
     def fun(x: Tensor):
         with torch.enable_grad():
@@ -91,7 +91,7 @@ def _merge_solve(x, info, x2, info2, mask: Tensor, add: bool):
     return x, info
 
 
-#: The line search's feasibility margin (:func:`facemorph.lbfgs.lbfgs`): from a state whose smallest J/J₀
+#: The line search's feasibility margin (:func:`facemorph.fit.lbfgs.lbfgs`): from a state whose smallest J/J₀
 #: is above it no trial step may fold an element; at or below it one may cross (so the search does not stall
 #: against the boundary). A round that ends folded is redone with 0 (strict).
 FEASIBILITY_MARGIN = 0.05
@@ -103,7 +103,7 @@ class _RoundEnd(NamedTuple):
     outer: int  # the round's index (0-based)
     t_it: float  # when the round started (perf_counter)
     counts0: list[int]  # the subjects' factorizations before the round
-    info: object  # the L-BFGS run's facemorph.lbfgs info
+    info: object  # the L-BFGS run's facemorph.fit.lbfgs info
     reports: dict  # subject -> its inverted-element report at the round's end
     prev: _Round  # the state the round started from
     u: Tensor  # (B, P, 3) the parameters it ended at
@@ -172,7 +172,7 @@ class FitRounds:
     def _reference_round(self) -> _Round:
         """The points in use, decided on the reference (so a fit resumed round by round decides as an
         uninterrupted one), the landmarks' data counts, and the reference's round (its rms_initial)."""
-        from ..projection import project_to_faces
+        from .projection import project_to_faces
 
         prob, opts, B = self.prob, self.opts, self.B
         with torch.no_grad():
@@ -226,7 +226,7 @@ class FitRounds:
 
     def _solve(self, act: Tensor, margin: float):
         """The round's solve for the subjects ``act``: the Gauss–Newton step, then L-BFGS; ``margin`` is the
-        line search's feasibility margin (:func:`~facemorph.lbfgs.lbfgs`)."""
+        line search's feasibility margin (:func:`~facemorph.fit.lbfgs.lbfgs`)."""
         prob, state, data, opts = self.prob, self.state, self.data, self.opts
         x, info = self._lbfgs(prob.unknowns(state.u), act, margin, 1, self.start_eval)
         # Where the Gauss–Newton step took the objective below half its start, the state moved far (the

@@ -35,16 +35,16 @@ def _default_residual_tol(host: HermiteMesh) -> float:
 
 
 def _locate(host_ref: HermiteMesh, points: Tensor, outside: str, tol: float, residual_tol, elements, xi):
-    """(e, ξ) of points: given, or found by :func:`facemorph.projection.embed_points`."""
+    """(e, ξ) of points: given, or found by :func:`facemorph.fit.projection.embed_points`."""
     if outside not in ("error", "nearest", "extrapolate"):
         raise ConfigError(f"outside must be 'error', 'nearest' or 'extrapolate', got {outside!r}")
     N = points.shape[0]
     if elements is None and xi is None:
         try:
-            from ..projection import embed_points
+            from ..fit.projection import embed_points
         except ImportError as exc:  # pragma: no cover - depends on the development state
             raise MeshError(
-                "finding slave material coordinates needs facemorph.projection.embed_points; pass elements= and xi="
+                "finding slave material coordinates needs facemorph.fit.projection.embed_points; pass elements= and xi="
             ) from exc
         emb = embed_points(host_ref, points, tol=tol, outside=outside, residual_tol=residual_tol)
         return (
@@ -150,7 +150,7 @@ def embed(
         slave: a :class:`HermiteMesh` (tricubic, bicubic, multilinear; versions and scale factors kept), an
             ``(N, 3)`` point tensor, or ``(vertices (V, 3), faces (T, 3), normals (V, 3) or None)``.
         outside: what to do with slave points outside the host (passed to
-            :func:`facemorph.projection.embed_points`): ``"error"``, ``"nearest"`` or ``"extrapolate"``.
+            :func:`facemorph.fit.projection.embed_points`): ``"error"``, ``"nearest"`` or ``"extrapolate"``.
         tol: how far outside [0, 1] a ξ may be and still count as inside (as ``embed_points``).
         residual_tol: largest accepted ‖X(e, ξ) − X_slave‖ (mm) for points inside; default as
             ``embed_points``, ``max(1e-10, 1000 eps)`` × the host's extent.
@@ -168,7 +168,7 @@ def embed(
             lower-order rows the node lacks.
 
     Example:
-        >>> from facemorph.builders import box_mesh
+        >>> from facemorph.mesh.builders import box_mesh
         >>> host = box_mesh((1, 1, 1), size=(10.0, 10.0, 10.0))
         >>> pts = torch.tensor([[2.0, 3.0, 4.0]], dtype=torch.float64)
         >>> emb = embed(host, pts, elements=torch.tensor([0]), xi=pts / 10)

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .. import hermite
+from ..mesh import hermite
 from ..errors import MeshError, check_shape
 from ..mesh import HermiteMesh
 

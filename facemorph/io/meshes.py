@@ -191,7 +191,7 @@ def to_trimesh(mesh: HermiteMesh, group: str | None = None, resolution: int = 4)
     ``element_id`` ``(V,)`` (EX identifiers), ``face`` ``(V,)`` and ``xi`` ``(V, dim)``.
 
     Example:
-        >>> from facemorph.builders import box_mesh
+        >>> from facemorph.mesh.builders import box_mesh
         >>> tm = to_trimesh(box_mesh((1, 1, 1)), resolution=2)
         >>> tm.is_watertight, round(float(tm.volume), 6)
         (True, 1.0)

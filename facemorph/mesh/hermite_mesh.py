@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .. import hermite
+from . import hermite
 from ..errors import InvertedElementError, MeshError, check_shape
 from . import faces as _faces
 from . import matrices as _matrices
@@ -47,7 +47,7 @@ class HermiteMesh:
         MeshError: inconsistent shapes or indices out of range.
 
     Example:
-        >>> from facemorph.builders import box_mesh
+        >>> from facemorph.mesh.builders import box_mesh
         >>> m = box_mesh((2, 1, 1), size=(2.0, 1.0, 1.0))
         >>> float(m.volume())
         2.0
@@ -318,7 +318,7 @@ class HermiteMesh:
     def live_dofs(self) -> Tensor | None:
         """Indices of the local DOFs that some element maps to a parameter ``(L',)``, or ``None`` when all
         are. A mesh without cross derivatives (as scaffoldmaker's) has half its tricubic local DOFs identically
-        zero: forms restricted to the live ones (``dofs=`` in :mod:`facemorph.objective`) cost 2–4× less."""
+        zero: forms restricted to the live ones (``dofs=`` in :mod:`facemorph.fit.objective`) cost 2–4× less."""
         live = (self.dof_coef != 0).any(-1).any(0)  # (L,)
         if bool(live.all()):
             return None

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from .. import hermite
+from . import hermite
 from ..errors import MeshError
 
 __all__ = ["basis_matrix", "dof_matrix"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .. import hermite
+from . import hermite
 from .parts import FIRST
 
 __all__ = ["det3", "gauss_basis", "gauss_dx_dxi", "measure"]

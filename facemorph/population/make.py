@@ -204,7 +204,7 @@ def _write_subject(out: Path, p: Mapping, src, frame: Mapping, max_points: int |
     its record in ``subjects.json``."""
     from ..io.landmarks import write_landmarks
     from ..io.scans import Scan, write_scan
-    from ..scan import vertex_normals
+    from ..scan.preprocess import vertex_normals
 
     V = deform(src.vertices, frame, p["deformations"])
     names = list(src.landmarks)

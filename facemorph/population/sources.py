@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import FacemorphError
-from ..landmark_names import MODEL_LANDMARKS
+from ..template.landmark_names import MODEL_LANDMARKS
 from .frames import face_frame
 
 #: The sources of :func:`make_subjects`.
@@ -54,7 +54,7 @@ def source_geometry(name: str) -> _Source:
     Raises:
         FacemorphError: an unknown source; MissingDependencyError: ``fsaverage`` without ``mne``.
     """
-    from .. import data
+    from ..io import data
 
     if name == "james":
         scan, lms = data.james()
@@ -76,7 +76,7 @@ def source_geometry(name: str) -> _Source:
 def _fsaverage_face() -> _Source:
     import trimesh
 
-    from .. import data
+    from ..io import data
     from ..template import fsaverage_face_model
 
     head = data.fsaverage_head()

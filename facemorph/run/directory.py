@@ -11,7 +11,7 @@ import torch
 
 from ..config import ConfigError
 from ..errors import FacemorphError
-from ..runconfig import RESUMABLE_KEYS, RunConfig, config_to_dict, flatten
+from .config import RESUMABLE_KEYS, RunConfig, config_to_dict, flatten
 
 CHECKPOINT_VERSION = 1
 _RUNS_ROOT = "runs"
@@ -36,8 +36,8 @@ def _latest_run(name: str) -> Path | None:
 
 def choose_run_dir(cfg: RunConfig, run_dir, resume: bool) -> Path:
     """The run directory, checked (nothing is written): one to resume must hold a run; a fresh run's must be
-    missing, empty, or (``output.overwrite``) facemorph's own (:mod:`facemorph.rundir`)."""
-    from ..rundir import check_dir, check_resumable
+    missing, empty, or (``output.overwrite``) facemorph's own (:mod:`facemorph.run.rundir`)."""
+    from .rundir import check_dir, check_resumable
 
     if run_dir is not None:
         d = Path(run_dir)

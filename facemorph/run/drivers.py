@@ -18,7 +18,7 @@ import torch
 from ..config import ConfigError
 from ..fit import FitError
 from ..io.atomic import json_safe
-from ..runconfig import RunConfig, dump_config, load_config, with_overrides
+from .config import RunConfig, dump_config, load_config, with_overrides
 from .directory import (
     checkpoint_round,
     choose_run_dir,
@@ -96,7 +96,7 @@ def run(
 
 def _begin(cfg: RunConfig, run_dir, resume: bool, runlog: RunLog, t0: float) -> ActiveRun:
     """Everything before the rounds: inputs checked, the run directory chosen and started (or resumed)."""
-    from ..rundir import RUN_LOCK, DirLock
+    from .rundir import RUN_LOCK, DirLock
 
     inp = prepare(cfg)
     d = choose_run_dir(cfg, run_dir, resume)
@@ -110,7 +110,7 @@ def _begin(cfg: RunConfig, run_dir, resume: bool, runlog: RunLog, t0: float) -> 
 
 
 def _start(cfg: RunConfig, inp: Inputs, d: Path, lock, resume: bool, runlog: RunLog, t0: float) -> ActiveRun:
-    from ..rundir import mark, prepare_dir
+    from .rundir import mark, prepare_dir
 
     fingerprint = json.dumps(json_safe(config_fingerprint(cfg)), sort_keys=True)
     params, history, converged, resumed_from = inp.host.params.detach().to("cpu", torch.float64).clone(), [], False, None

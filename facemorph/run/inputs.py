@@ -17,7 +17,7 @@ from torch import Tensor
 from ..config import ConfigError
 from ..errors import MeshError
 from ..mesh import HermiteMesh
-from ..runconfig import RunConfig, check_inputs
+from .config import RunConfig, check_inputs
 from .model import Model, load_model
 
 log = logging.getLogger(__package__)
@@ -58,7 +58,7 @@ class Inputs:
     attachments: tuple[Tensor, Tensor, Tensor] | None
     landmarks: Any | None  # facemorph.fit.Landmarks: the model's landmarks pulled to the scan's, or None
     truth: Truth | None
-    transform: Any | None  # facemorph.registration.Transform (scan -> model) or None
+    transform: Any | None  # facemorph.scan.registration.Transform (scan -> model) or None
     muscle_data: dict[str, np.ndarray]  # {muscle: (K, 3)} segmented muscle data in the model's frame
     embedded: Any | None  # facemorph.hostmesh.EmbeddedSet of the muscles in the reference host
     device: torch.device
@@ -79,7 +79,7 @@ def _centre(mesh: HermiteMesh) -> Tensor:
 
 
 def _synthetic(cfg: RunConfig, host: HermiteMesh):
-    from ..synthetic import make_case
+    from ..mesh.synthetic import make_case
 
     s = cfg.scan.synthetic
     group = cfg.fit.group
@@ -135,7 +135,7 @@ def _real_scan(cfg: RunConfig, model: Model):
 
     s, r = cfg.scan, cfg.registration
     if s.dataset:
-        from .. import data
+        from ..io import data
 
         loaders = {"james": data.james, "mean_face": lambda: data.mean_face(units=s.units),
                    "afm_template": data.afm_template, "mediapipe_face": data.mediapipe_face}
@@ -150,11 +150,11 @@ def _real_scan(cfg: RunConfig, model: Model):
         lms = model.canonical(lms)
     transform = None
     if r.transform:
-        from ..registration import Transform
+        from ..scan.registration import Transform
 
         transform = Transform.from_json(r.transform)
     elif r.enabled and lms:
-        from ..registration import register
+        from ..scan.registration import register
 
         opts = r.options
         if opts.surface_group is None and cfg.fit.group in model.host.groups:
@@ -182,7 +182,7 @@ def _landmarks(cfg: RunConfig, model: Model, scan_lms: dict, transform):
     model's landmark, pulled to the scan's landmark in the model frame (:class:`facemorph.fit.Landmarks`)."""
     from ..fit import Landmarks
     from ..io.landmarks import read_name_map
-    from ..projection import project_to_faces
+    from ..fit.projection import project_to_faces
 
     mapping = read_name_map(cfg.registration.map) if cfg.registration.map else {}
     scan_by_model = {mapping.get(k, k): np.asarray(v, dtype=np.float64) for k, v in scan_lms.items()}

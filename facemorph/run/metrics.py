@@ -17,7 +17,7 @@ from torch import Tensor
 
 from ..io.atomic import json_safe
 from ..mesh import HermiteMesh
-from ..runconfig import RunConfig
+from .config import RunConfig
 from .inputs import Inputs, Truth
 
 
@@ -131,8 +131,8 @@ def table_markdown(metrics: Mapping) -> str:
 
 
 def _muscle_rows(cfg: RunConfig, inp: Inputs, moved: dict[str, HermiteMesh]) -> dict[str, dict]:
-    from ..projection import project_to_faces
-    from ..synthetic import sample_surface
+    from ..fit.projection import project_to_faces
+    from ..mesh.synthetic import sample_surface
 
     rows = {}
     s = cfg.scan.synthetic

@@ -15,11 +15,11 @@ import torch
 
 from ..config import ConfigError
 from ..mesh import HermiteMesh
-from ..runconfig import RunConfig
+from .config import RunConfig
 
 
 def shell_face_model(shape: Sequence[int] = (8, 6, 1)) -> tuple[HermiteMesh, dict[str, HermiteMesh]]:
-    """The builtin model: :func:`~facemorph.builders.shell_mesh` (groups ``skin``, ``deep``) as the host and
+    """The builtin model: :func:`~facemorph.mesh.builders.shell_mesh` (groups ``skin``, ``deep``) as the host and
     two tricubic Hermite muscles embedded in it, built over sub-boxes of the shell's grid coordinates:
 
     - ``zygomaticus``: an oblique strip from the mouth corner up to the cheekbone (4 × 1 × 1 elements);
@@ -27,7 +27,7 @@ def shell_face_model(shape: Sequence[int] = (8, 6, 1)) -> tuple[HermiteMesh, dic
 
     Both lie in the middle of the shell's thickness (grid ξ₃ 0.35–0.65), well inside the host.
     """
-    from ..builders import shell_map, shell_mesh, structured_mesh
+    from ..mesh.builders import shell_map, shell_mesh, structured_mesh
 
     host = shell_mesh(tuple(shape))
     phi = shell_map()

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from ..mesh import HermiteMesh
-from ..runconfig import RunConfig
+from .config import RunConfig
 from .inputs import Inputs
 from .metrics import displacement, truth_error
 
@@ -122,7 +122,7 @@ def write_subject_frame(cfg: RunConfig, inp: Inputs, fitted: HermiteMesh, moved:
     if inp.transform is None and inp.scan_scale == 1.0:
         return []
     from ..io.exformat import write_ex
-    from ..registration import Transform
+    from ..scan.registration import Transform
 
     inv = (inp.transform or Transform.identity()).inverse()
 

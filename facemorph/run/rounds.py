@@ -17,7 +17,7 @@ from torch import Tensor
 from ..fit import FitError, FitOptions, fit_surfaces, predicted_rms_change, stop_reason
 from ..io.atomic import json_safe
 from ..mesh import HermiteMesh
-from ..runconfig import RunConfig
+from .config import RunConfig
 from .directory import CHECKPOINT_VERSION, write_checkpoint
 from .inputs import Inputs, Truth
 from .log import log_line
@@ -44,7 +44,7 @@ class ActiveRun:
     converged: bool
     resumed_from: int | None
     t0: float
-    lock: Any = None  # the run directory's facemorph.rundir.DirLock, held until the run ends
+    lock: Any = None  # the run directory's facemorph.run.rundir.DirLock, held until the run ends
     projection: dict | None = None  # the exact projection at ``params`` (fit_surfaces' on_round), when known
 
     @property

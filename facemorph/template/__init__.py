@@ -3,14 +3,14 @@ facial expression embedded in it and landmarks as material points.
 
 :func:`build_face_model` builds one on any surface (mm), :func:`fsaverage_face_model` on MNE's fsaverage
 head; how (the chart, the region, the muscles, the landmarks) is ``docs/design.md``, "The face model".
-Landmark names are those of :mod:`facemorph.landmark_names`. ``python -m facemorph.template OUTDIR`` writes
+Landmark names are those of :mod:`facemorph.template.landmark_names`. ``python -m facemorph.template OUTDIR`` writes
 the fsaverage model. The package imports torch and numpy at the top; scipy (already a dependency) inside
 functions.
 """
 
 from __future__ import annotations
 
-from ..landmark_names import IBUG68_NAMES, LANDMARK_ALIASES, MODEL_LANDMARKS
+from .landmark_names import IBUG68_NAMES, LANDMARK_ALIASES, MODEL_LANDMARKS
 from .build import build_face_model
 from .chart import FaceChart
 from .errors import TemplateError

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..builders import structured_mesh
+from ..mesh.builders import structured_mesh
 from ..errors import FacemorphError
-from ..landmark_names import MODEL_LANDMARKS
+from .landmark_names import MODEL_LANDMARKS
 from ..mesh import HermiteMesh, Marker
 from .chart import FaceChart, field_design, fit_field
 from .errors import TemplateError
@@ -83,7 +83,7 @@ def build_face_model(
         surface_vertices: ``(V, 3)`` surface points in mm (a closed head or an open face scan).
         surface_triangles: ``(T, 3)`` vertex indices.
         landmarks: optional ``{name: (3,)}`` in mm (canonical names, aliases or iBUG-68 ``lmNN``; see
-            :mod:`facemorph.landmark_names`). ``nasion`` with ``lpa``/``rpa`` (or another left/right pair) fixes the frame;
+            :mod:`facemorph.template.landmark_names`). ``nasion`` with ``lpa``/``rpa`` (or another left/right pair) fixes the frame;
             nasion, pronasale, menton, stomion, mouth and eye corners place the region, the depth field and
             the muscles. Landmarks inside the region become host material points on the skin.
         shape: host elements (azimuth, elevation, depth).

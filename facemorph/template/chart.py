@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .. import hermite
+from ..mesh import hermite
 
 __all__ = ["FaceChart", "field_design", "fit_field"]
 

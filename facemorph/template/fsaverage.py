@@ -20,11 +20,11 @@ def fsaverage_face_model(atlas: bool = True, **kw) -> FaceModel:
     MRI-derived average scalp, 2,033 vertices, in mm) with its fiducials (nasion, lpa, rpa) as landmarks.
 
     With ``atlas`` (the default) the other facial landmarks come from a real face registered onto it
-    (:func:`facemorph.data.fsaverage_atlas_landmarks`: menpo3d's mean face), not from proportions; their
+    (:func:`facemorph.io.data.fsaverage_atlas_landmarks`: menpo3d's mean face), not from proportions; their
     ``landmark_sources`` say ``"atlas"``. Keyword arguments go to :func:`build_face_model`; ``landmarks``
     given there win over both.
     """
-    from ..data import fsaverage_atlas_landmarks, fsaverage_head
+    from ..io.data import fsaverage_atlas_landmarks, fsaverage_head
 
     head = fsaverage_head()
     lms = dict(head.fiducials)

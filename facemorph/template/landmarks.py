@@ -1,4 +1,4 @@
-"""A face model's landmarks by canonical name (the vocabulary itself is :mod:`facemorph.landmark_names`)."""
+"""A face model's landmarks by canonical name (the vocabulary itself is :mod:`facemorph.template.landmark_names`)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ..landmark_names import canonical_name
+from .landmark_names import canonical_name
 from .errors import TemplateError
 
 __all__ = ["canonical_landmarks"]

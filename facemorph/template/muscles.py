@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..builders import structured_mesh
+from ..mesh.builders import structured_mesh
 from ..mesh import HermiteMesh, MeshGroup
 from .chart import FaceChart
 from .errors import TemplateError

@@ -8,7 +8,7 @@ import logging
 import numpy as np
 import torch
 
-from ... import hermite
+from ...mesh import hermite
 from ...errors import FileFormatError, MeshError
 from ...mesh import HermiteMesh, Marker, MeshGroup
 from .records import BASIS_KIND, Element, ElementField, Node, Region, Term, ranges

@@ -7,7 +7,7 @@ import re
 
 import numpy as np
 
-from ... import hermite
+from ...mesh import hermite
 from .cursor import INT, Cursor, key_values
 from .records import (
     BASIS_KIND,

@@ -55,7 +55,7 @@ def read_ex(path: str | os.PathLike, field: str = "coordinates", elem_path: str 
 
     Example:
         >>> import os, tempfile
-        >>> from facemorph.builders import box_mesh
+        >>> from facemorph.mesh.builders import box_mesh
         >>> from facemorph.io.exformat import write_ex
         >>> path = os.path.join(tempfile.mkdtemp(), "box.exf")
         >>> write_ex(box_mesh((2, 1, 1)), path)

@@ -12,7 +12,7 @@ from dataclasses import field as dc_field
 
 import numpy as np
 
-from ... import hermite
+from ...mesh import hermite
 
 #: Zinc's node value label names → label index k = k₁ + 2k₂ + 4k₃.
 LABEL_INDEX = {name: k for k, name in enumerate(hermite.LABEL_NAMES)}

@@ -9,8 +9,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from ..config import ConfigError, load_yaml, parse_overrides
-from ..errors import FileFormatError
+from ...config import ConfigError, load_yaml, parse_overrides
+from ...errors import FileFormatError
 from .schema import LANDMARK_WORDS, PATH_KEYS
 
 

@@ -15,7 +15,7 @@ import socket
 import time
 from pathlib import Path
 
-from .config import ConfigError
+from ..config import ConfigError
 
 __all__ = ["MARKER", "RUN_LOCK", "DirLock", "is_output", "is_marked", "mark", "foreign_files", "check_dir", "prepare_dir",
            "check_resumable", "alive", "is_temp"]
@@ -71,8 +71,8 @@ def foreign_files(d: Path) -> list[str]:
 
 def mark(d: Path, kind: str = "run") -> Path:
     """Write the marker into ``d`` (made if missing) unless it is there; returns its path."""
-    from . import __version__
-    from .io.atomic import atomic_write_text
+    from .. import __version__
+    from ..io.atomic import atomic_write_text
 
     d = Path(d)
     d.mkdir(parents=True, exist_ok=True)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..errors import MeshError
-from ..mesh import HermiteMesh, det3, gauss_dx_dxi
+from ...errors import MeshError
+from ...mesh import HermiteMesh, det3, gauss_dx_dxi
 
 
 def _gauss_jacobians(mesh: HermiteMesh, u: Tensor, order: int, dofs: Tensor | None = None) -> tuple[Tensor, Tensor]:

@@ -3,14 +3,14 @@
 A robust weighted Umeyama fit x′ = s R x + t on landmarks (wrong ones rejected by least median of squares),
 refined by Open3D's point-to-plane ICP; the result is a :class:`Transform` (scan → model) with its residuals.
 One module a part: :mod:`.similarity`, :mod:`.transform`, :mod:`.icp`, :mod:`.pipeline`. Its place in the
-pipeline (``docs/design.md#the-pipeline``) and the method: ``docs/scans.md#registration-facemorphregistration``.
+pipeline (``docs/design.md#the-pipeline``) and the method: ``docs/scans.md#registration-facemorphscanregistration``.
 """
 
 from __future__ import annotations
 
-from ..io.landmarks import LandmarkError
-from ..landmark_names import IBUG68_RIGID
-from ..scan import region_mask
+from ...io.landmarks import LandmarkError
+from ...template.landmark_names import IBUG68_RIGID
+from ..preprocess import region_mask
 from .icp import IcpResult, icp, model_surface
 from .pipeline import RegistrationOptions, register
 from .similarity import (

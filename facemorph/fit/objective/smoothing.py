@@ -10,9 +10,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .. import hermite
-from ..errors import MeshError
-from ..mesh import HermiteMesh, det3
+from ...mesh import hermite
+from ...errors import MeshError
+from ...mesh import HermiteMesh, det3
 from .quadratic import ElementQuadratic, _basis
 
 

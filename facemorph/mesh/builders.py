@@ -15,8 +15,8 @@ import torch
 from torch import Tensor
 
 from . import hermite
-from .errors import MeshError
-from .mesh import HermiteMesh, MeshGroup
+from ..errors import MeshError
+from . import HermiteMesh, MeshGroup
 
 __all__ = [
     "structured_mesh",

@@ -7,8 +7,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..errors import FacemorphError, require
-from ..scan import vertex_normals
+from ...errors import FacemorphError, require
+from ..preprocess import vertex_normals
 from .transform import Transform
 
 
@@ -24,11 +24,11 @@ def model_surface(model, group: str | None = None, resolution: int = 6) -> tuple
     Raises:
         FacemorphError: a model without normals (a bare point cloud).
     """
-    from ..io.scans import Scan
-    from ..mesh import HermiteMesh
+    from ...io.scans import Scan
+    from ...mesh import HermiteMesh
 
     if isinstance(model, HermiteMesh):
-        from ..io.meshes import surface_arrays
+        from ...io.meshes import surface_arrays
 
         if group is None and "skin" in model.groups:
             group = "skin"
@@ -88,7 +88,7 @@ def icp(
     Raises:
         FacemorphError: empty inputs, an unknown kernel, or no correspondences at all.
     """
-    o3d = require("open3d", "scan", "ICP refinement (facemorph.registration.icp)")
+    o3d = require("open3d", "scan", "ICP refinement (facemorph.scan.registration.icp)")
     reg = o3d.pipelines.registration
     T0 = np.eye(4) if init is None else (init.matrix if isinstance(init, Transform) else np.asarray(init, np.float64))
     src = np.asarray(source, dtype=np.float64) @ T0[:3, :3].T + T0[:3, 3]

@@ -5,7 +5,7 @@ Every key, its default and meaning, and how paths, includes, overrides and error
 checks, ``load`` the entry points.
 """
 
-from ..config import ConfigError
+from ...config import ConfigError
 from .layers import expand_path, expand_path_value, flatten, merge_includes
 from .load import (
     check_inputs,

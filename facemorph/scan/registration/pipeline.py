@@ -9,14 +9,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ConfigError, FacemorphError
-from ..io.landmarks import LandmarkError, match_landmarks
-from ..scan import region_mask
+from ...errors import ConfigError, FacemorphError
+from ...io.landmarks import LandmarkError, match_landmarks
+from ..preprocess import region_mask
 from .icp import icp, model_surface
 from .similarity import robust_umeyama, umeyama
 from .transform import Transform
 
-log = logging.getLogger("facemorph.registration")
+log = logging.getLogger("facemorph.scan.registration")
 
 
 # ---------------------------------------------------------------------------------------------- the pipeline
@@ -103,7 +103,7 @@ class RegistrationOptions:
 
 
 def _points_of(scan) -> np.ndarray:
-    from ..io.scans import Scan
+    from ...io.scans import Scan
 
     if isinstance(scan, Scan):
         return scan.points
@@ -261,8 +261,8 @@ def _on_scan(scan, names: Sequence[str], src: np.ndarray, tol: float | None) -> 
     on = np.ones(len(names), dtype=bool)
     if tol is None or scan is None:
         return on, {}
-    from ..io.scans import Scan
-    from ..scan import surface_distance
+    from ...io.scans import Scan
+    from ..preprocess import surface_distance
 
     sc = scan if isinstance(scan, Scan) else Scan(_points_of(scan))
     if sc.n_points < 3:

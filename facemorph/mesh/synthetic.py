@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .errors import ConfigError
-from .mesh import HermiteMesh
+from ..errors import ConfigError
+from . import HermiteMesh
 
 __all__ = ["shear_y", "shear_z", "compose", "sag_map", "cheek_map", "twist_map", "radial_bulge_map", "twist_bulge_map", "SyntheticCase", "make_case", "sample_surface"]
 

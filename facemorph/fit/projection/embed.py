@@ -9,8 +9,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import ConfigError, MeshError, OutsideHostError
-from ..mesh import HermiteMesh
+from ...errors import ConfigError, MeshError, OutsideHostError
+from ...mesh import HermiteMesh
 from .basis import (
     default_tol,
     eval_cell,
@@ -22,7 +22,7 @@ from .faces import finish_projection, prepare_faces, project_flat
 
 __all__ = ["Embedding", "embed_points"]
 
-log = logging.getLogger("facemorph.projection")  # the name it has always logged under
+log = logging.getLogger("facemorph.fit.projection")  # the name it has always logged under
 
 
 class Embedding(NamedTuple):
@@ -147,7 +147,7 @@ def embed_points(
         ValueError: an unknown ``outside`` policy.
 
     Example:
-        >>> from facemorph.builders import box_mesh
+        >>> from facemorph.mesh.builders import box_mesh
         >>> m = box_mesh((2, 1, 1), size=(2.0, 1.0, 1.0))
         >>> emb = embed_points(m, torch.tensor([[1.5, 0.25, 0.5]], dtype=torch.float64))
         >>> emb.elements, emb.xi

@@ -15,8 +15,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .errors import FacemorphError
-from .mesh import HermiteMesh
+from ..errors import FacemorphError
+from ..mesh import HermiteMesh
 
 __all__ = ["HessianPattern", "BandedCholesky", "SparseLU", "DenseCholesky", "NodeBlocks", "factor", "cost", "KINDS"]
 

@@ -21,9 +21,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .errors import FacemorphError
-from .io.landmarks import read_landmarks, rename
-from .io.scans import Scan, read_scan
+from ..errors import FacemorphError
+from .landmarks import read_landmarks, rename
+from .scans import Scan, read_scan
 
 __all__ = [
     "cache_dir",
@@ -212,7 +212,7 @@ def fsaverage_head(version: str = MNE_VERSION) -> FsaverageHead:
     Raises:
         MissingDependencyError: ``mne`` is not installed. FacemorphError: the download or the file failed.
     """
-    from .errors import require
+    from ..errors import require
 
     mne = require("mne", "model", "reading MNE's fsaverage head (FIF files)")
     head = mne_file("fsaverage-head.fif", version)
@@ -261,10 +261,10 @@ def fsaverage_atlas_landmarks(shape=(10, 8, 2), thickness: float = 12.0) -> dict
     import json
     import warnings
 
-    from .io.atomic import atomic_write_text
-    from .landmark_names import MODEL_LANDMARKS
-    from .registration import RegistrationOptions, register
-    from .template import build_face_model, canonical_landmarks
+    from .atomic import atomic_write_text
+    from ..template.landmark_names import MODEL_LANDMARKS
+    from ..scan.registration import RegistrationOptions, register
+    from ..template import build_face_model, canonical_landmarks
 
     shape = tuple(int(n) for n in shape)
     key = f"fsaverage-atlas-v{ATLAS_VERSION}-mne{MNE_VERSION}-menpo3d{MENPO3D_VERSION}-{'x'.join(map(str, shape))}-" \

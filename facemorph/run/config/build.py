@@ -9,8 +9,8 @@ import typing
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from ..config import ConfigError, _check, construct
-from ..errors import FacemorphError
+from ...config import ConfigError, _check, construct
+from ...errors import FacemorphError
 from .schema import (
     _FLAT,
     _INTERNAL,
@@ -153,7 +153,7 @@ def _validate(cfg: RunConfig) -> None:
             torch.device(dev)
         except (RuntimeError, ValueError):
             raise ConfigError(f"{cfg.where('device')}: device must be cpu, cuda, cuda:N or auto, got {dev!r}") from None
-    from ..threads import resolve
+    from ...threads import resolve
 
     try:
         resolve(cfg.threads)

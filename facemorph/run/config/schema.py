@@ -9,14 +9,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..errors import ConfigError
-from ..fit import FitOptions
-from ..registration import RegistrationOptions
+from ...errors import ConfigError
+from ...fit import FitOptions
+from ...scan.registration import RegistrationOptions
 
 
 @dataclass(frozen=True)
 class SyntheticScan:
-    """A synthetic scan of a known deformation of the host (:func:`facemorph.synthetic.make_case`)."""
+    """A synthetic scan of a known deformation of the host (:func:`facemorph.mesh.synthetic.make_case`)."""
 
     case: str = "sag"
     points: int = 5000

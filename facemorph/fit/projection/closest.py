@@ -9,8 +9,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import ConfigError, MeshError
-from ..mesh import HermiteMesh
+from ...errors import ConfigError, MeshError
+from ...mesh import HermiteMesh
 from .basis import (
     default_tol,
     face_coefficients,
@@ -100,7 +100,7 @@ def project_to_faces(
             batch that does not broadcast.
 
     Example:
-        >>> from facemorph.builders import box_mesh
+        >>> from facemorph.mesh.builders import box_mesh
         >>> m = box_mesh((1, 1, 1))
         >>> pr = project_to_faces(m, torch.tensor([[0.5, 0.5, 2.0]], dtype=torch.float64))
         >>> pr.distance, pr.faces, pr.normal

@@ -9,8 +9,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import ConfigError, MeshError
-from ..mesh import HermiteMesh
+from ...errors import ConfigError, MeshError
+from ...mesh import HermiteMesh
 from .basis import (
     eval_face,
     face_blocks,

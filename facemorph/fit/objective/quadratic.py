@@ -10,9 +10,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .. import hermite
-from ..errors import ConfigError, MeshError
-from ..mesh import HermiteMesh
+from ...mesh import hermite
+from ...errors import ConfigError, MeshError
+from ...mesh import HermiteMesh
 
 
 @dataclass

@@ -14,8 +14,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .errors import FacemorphError, require
-from .io.scans import Scan, read_scan
+from ..errors import FacemorphError, require
+from ..io.scans import Scan, read_scan
 
 __all__ = [
     "PreprocessOptions",

@@ -12,8 +12,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import require
-from ..io.landmarks import LandmarkError
+from ...errors import require
+from ...io.landmarks import LandmarkError
 
 
 # ---------------------------------------------------------------------------------------------- helpers

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import FacemorphError, FileFormatError, MeshError, check_shape
+from ...errors import FacemorphError, FileFormatError, MeshError, check_shape
 from .similarity import as_tensor, axis_angle, similarity_matrix
 
 
@@ -113,8 +113,8 @@ class Transform:
         """Apply to points (``(..., 3)`` array or tensor, same type/dtype/device back), a
         :class:`~facemorph.io.scans.Scan`, a ``trimesh.Trimesh``/``PointCloud`` (a copy), or a
         :class:`~facemorph.mesh.HermiteMesh` (value rows s R x + t, derivative rows s R d)."""
-        from ..io.scans import Scan
-        from ..mesh import HermiteMesh
+        from ...io.scans import Scan
+        from ...mesh import HermiteMesh
 
         if isinstance(obj, Scan):
             return self.apply_scan(obj)
@@ -192,7 +192,7 @@ class Transform:
         """The JSON text of :meth:`to_dict`; written atomically to ``path`` when given."""
         text = json.dumps(self.to_dict(), indent=indent, allow_nan=False) + "\n"
         if path is not None:
-            from ..io.atomic import atomic_write_text
+            from ...io.atomic import atomic_write_text
 
             atomic_write_text(path, text)
         return text

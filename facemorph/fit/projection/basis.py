@@ -7,8 +7,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import MeshError, check_shape
-from ..mesh import HermiteMesh
+from ...errors import MeshError, check_shape
+from ...mesh import HermiteMesh
 
 __all__ = ["default_tol", "eval_cell", "eval_face", "face_blocks", "face_coefficients", "flatten_batch", "h4_orders",
            "hermite_coefficients", "mesh_subjects"]

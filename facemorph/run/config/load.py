@@ -10,7 +10,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from ..config import ConfigError, _check
+from ...config import ConfigError, _check
 from .build import _build, _choice, _unknown, _validate
 from .layers import _apply_overrides, _load_layers, _record, _resolve_paths
 from .schema import (
