@@ -50,8 +50,8 @@ from facemorph.batch import load_batch_config, load_run_config, run_batch
 from facemorph.fit import fit_surface, fit_surfaces
 from facemorph.io.exformat import read_ex, write_ex
 from facemorph.io.scans import Scan, read_scan, write_scan
-from facemorph.run import shell_face_model
 from facemorph.mesh.synthetic import make_case
+from facemorph.run import shell_face_model
 
 QUICK = {"subjects": 2, "points": 200, "shape": [4, 3, 1], "rounds": 2, "max_inner": 20}
 BATCH_SIZES = (1, 2, 4, 8)

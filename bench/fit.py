@@ -71,8 +71,8 @@ def _sync(device) -> None:
 def _cheek(shape, n_points, threads, device=None):
     import torch
 
-    from facemorph.mesh.builders import shell_mesh
     from facemorph.fit import fit_surface
+    from facemorph.mesh.builders import shell_mesh
     from facemorph.mesh.synthetic import make_case
 
     torch.set_num_threads(threads)

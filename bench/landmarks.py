@@ -61,10 +61,10 @@ def figure(path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from facemorph.io import data
     from facemorph import template as T
-    from facemorph.template.landmark_names import MODEL_LANDMARKS
+    from facemorph.io import data
     from facemorph.template.frame import choose_frame, point_angles
+    from facemorph.template.landmark_names import MODEL_LANDMARKS
     from facemorph.template.surface import Surface, cast_rays, check_surface, directions
 
     head = data.fsaverage_head()

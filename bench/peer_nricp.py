@@ -276,9 +276,9 @@ def make_problem(model: str = "auto", resolution: int = 4, crop: float = 25.0, m
     import torch
     import trimesh
 
+    from facemorph.fit.projection import project_to_faces
     from facemorph.io import data
     from facemorph.io.meshes import to_trimesh
-    from facemorph.fit.projection import project_to_faces
     from facemorph.scan.registration import RegistrationOptions, register
 
     if face == "james":
@@ -396,8 +396,8 @@ def measure_hermite(prob: Problem, mesh) -> dict:
     """Data RMS to the Hermite skin and to its tessellation, landmark RMS (see the module notes)."""
     import torch
 
-    from facemorph.io.meshes import to_trimesh
     from facemorph.fit.projection import project_to_faces
+    from facemorph.io.meshes import to_trimesh
 
     with torch.no_grad():
         pr = project_to_faces(mesh, torch.as_tensor(prob.points, dtype=mesh.dtype), group=GROUP)

@@ -23,8 +23,8 @@ import time
 
 import torch
 
-from facemorph.mesh.builders import shell_map, shell_mesh
 from facemorph.fit.projection import embed_points, project_to_faces
+from facemorph.mesh.builders import shell_map, shell_mesh
 
 
 def _best(fn, repeat: int, device: torch.device) -> tuple[float, float]:

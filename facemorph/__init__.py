@@ -18,9 +18,9 @@ from .errors import (
     OutsideHostError,
 )
 from .fit import FitError, FitOptions, FitResult, fit_surface
+from .fit.projection import Embedding, Projection, embed_points, project_to_faces
 from .hostmesh import Embedded, embed, embed_many
 from .mesh import HermiteMesh, Marker, MeshGroup
-from .fit.projection import Embedding, Projection, embed_points, project_to_faces
 
 __all__ = [
     "__version__",

@@ -25,8 +25,8 @@ import yaml
 from facemorph.cli import main
 from facemorph.io.exformat import read_ex
 from facemorph.io.scans import Scan, write_scan
-from facemorph.run import shell_face_model
 from facemorph.mesh.synthetic import make_case
+from facemorph.run import shell_face_model
 
 ROOT = Path(__file__).resolve().parent.parent
 

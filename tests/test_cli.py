@@ -13,9 +13,9 @@ import pytest
 import torch
 
 from facemorph import __version__, cli
-from facemorph.mesh.builders import box_mesh, shell_mesh
 from facemorph.io import read_mesh
 from facemorph.io.exformat import write_ex
+from facemorph.mesh.builders import box_mesh, shell_mesh
 
 ROOT = Path(__file__).resolve().parents[1]
 

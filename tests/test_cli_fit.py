@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from facemorph.mesh.builders import box_mesh, shell_mesh
 from facemorph.cli import main
 from facemorph.io.exformat import read_ex, write_ex
 from facemorph.io.points import read_points, write_points
+from facemorph.mesh.builders import box_mesh, shell_mesh
 from facemorph.mesh.synthetic import make_case
 
 

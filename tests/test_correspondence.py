@@ -11,12 +11,12 @@ import pytest
 import torch
 
 from facemorph import MeshError
-from facemorph.mesh.builders import shell_mesh
 from facemorph.cli import main
 from facemorph.errors import FileFormatError
 from facemorph.fit import FitOptions, Landmarks, fit_surface
 from facemorph.io.exformat import read_datapoints, write_datapoints, write_ex
 from facemorph.mesh import Marker
+from facemorph.mesh.builders import shell_mesh
 from facemorph.mesh.synthetic import make_case, sample_surface
 
 

@@ -27,11 +27,17 @@ from cmlibs.zinc.element import Element, Elementbasis  # noqa: E402
 from cmlibs.zinc.field import Field  # noqa: E402
 from cmlibs.zinc.result import RESULT_OK  # noqa: E402
 
-from facemorph.mesh import hermite  # noqa: E402
-from facemorph.mesh.builders import box_mesh, shell_map, shell_mesh, structured_mesh  # noqa: E402
 from facemorph.errors import FileFormatError, MeshError  # noqa: E402
 from facemorph.io.exformat import read_ex, write_ex  # noqa: E402
-from facemorph.mesh import FACE_NAMES, HermiteMesh, Marker, MeshGroup, face_xi  # noqa: E402
+from facemorph.mesh import (  # noqa: E402
+    FACE_NAMES,
+    HermiteMesh,
+    Marker,
+    MeshGroup,
+    face_xi,
+    hermite,  # noqa: E402
+)
+from facemorph.mesh.builders import box_mesh, shell_map, shell_mesh, structured_mesh  # noqa: E402
 
 N_POINTS = 1000
 

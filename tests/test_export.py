@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from facemorph import FileFormatError, MeshError, MissingDependencyError
-from facemorph.mesh.builders import box_mesh, shell_mesh, structured_mesh
 from facemorph.io import meshes
 from facemorph.io.meshes import export, surface_arrays, to_pyvista_surface, to_trimesh, to_unstructured_grid
+from facemorph.mesh.builders import box_mesh, shell_mesh, structured_mesh
 
 pv = pytest.importorskip("pyvista")
 trimesh = pytest.importorskip("trimesh")

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from facemorph import MeshError
-from facemorph.mesh.builders import shell_mesh
 from facemorph.fit import FitError, FitOptions, FitResult, fit_surface, free_rows
+from facemorph.mesh.builders import shell_mesh
 from facemorph.mesh.synthetic import make_case
 
 
@@ -288,9 +288,8 @@ def test_lbfgs_refuses_a_jump_into_a_fold_but_not_a_crossing_at_its_edge():
 def test_forms_over_live_local_dofs_equal_the_full_ones(monkeypatch):
     """A mesh without cross derivatives (as scaffoldmaker writes) has half of its tricubic local DOFs mapped
     with coefficient 0; the fit builds its forms over the live ones only, with the same result."""
-    from facemorph.mesh import hermite
+    from facemorph.mesh import HermiteMesh, hermite
     from facemorph.mesh.builders import shell_mesh
-    from facemorph.mesh import HermiteMesh
 
     m = shell_mesh((4, 3, 1))
     cross = torch.tensor([sum(k) >= 2 for k in hermite.label_multi_indices(m.basis)] * 8)

@@ -18,10 +18,9 @@ import pytest
 import torch
 
 from facemorph import MeshError
-from facemorph.mesh import hermite
-from facemorph.mesh.builders import box_mesh, shell_mesh, structured_mesh
 from facemorph.hostmesh import TriangleSurface, deformation_derivatives, embed, embed_many
-from facemorph.mesh import HermiteMesh
+from facemorph.mesh import HermiteMesh, hermite
+from facemorph.mesh.builders import box_mesh, shell_mesh, structured_mesh
 
 DT = torch.float64
 HOST_SHAPE = (2, 2, 1)

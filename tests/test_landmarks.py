@@ -159,9 +159,9 @@ def test_name_maps_and_matching(tmp_path):
 
 def test_material_point_landmarks(tmp_path):
     """Model landmarks as (element, ξ) material points: a CSV and EX markers, evaluated on the mesh."""
-    from facemorph.mesh.builders import shell_mesh
     from facemorph.io.exformat import read_ex, write_ex
     from facemorph.mesh import Marker
+    from facemorph.mesh.builders import shell_mesh
 
     mesh = shell_mesh((4, 3, 1))
     rows = [("tip", 6, (0.5, 0.5, 1.0)), ("brow", 9, (0.25, 0.75, 1.0)), ("cheek", 1, (0.1, 0.2, 0.9))]

@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from facemorph import MeshError
-from facemorph.mesh.builders import box_mesh, shell_mesh
 from facemorph.fit.objective import (
     data_term,
     global_volume_penalty,
@@ -16,6 +15,7 @@ from facemorph.fit.objective import (
     smoothing_term,
     volume_terms,
 )
+from facemorph.mesh.builders import box_mesh, shell_mesh
 
 
 @pytest.fixture

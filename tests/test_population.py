@@ -14,11 +14,11 @@ import torch
 
 from facemorph import cli
 from facemorph import population as pop
-from facemorph.mesh.builders import shell_mesh
 from facemorph.errors import FileFormatError
 from facemorph.io.exformat import read_ex, write_ex
 from facemorph.io.landmarks import read_landmarks
 from facemorph.io.scans import read_scan
+from facemorph.mesh.builders import shell_mesh
 from facemorph.run import shell_face_model
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from facemorph.mesh.builders import box_mesh, shell_map, shell_mesh, structured_mesh
 from facemorph.errors import MeshError, OutsideHostError
-from facemorph.mesh import face_xi
 from facemorph.fit.projection import embed_points, hermite_coefficients, project_to_faces
+from facemorph.mesh import face_xi
+from facemorph.mesh.builders import box_mesh, shell_map, shell_mesh, structured_mesh
 
 F64 = torch.float64
 

@@ -424,9 +424,9 @@ def test_cli_register_end_to_end(tmp_path, rng):
 
 def test_cli_register_hermite_markers(tmp_path, rng):
     """An EX model with markers as the model landmarks (material points evaluated on the mesh)."""
-    from facemorph.mesh.builders import shell_mesh
     from facemorph.io.exformat import write_ex
     from facemorph.mesh import Marker
+    from facemorph.mesh.builders import shell_mesh
 
     mesh = shell_mesh((4, 3, 1))
     mesh.markers = [Marker(f"k{i}", int(e), np.array([a, b, 1.0])) for i, (e, a, b) in

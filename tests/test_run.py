@@ -371,10 +371,10 @@ def test_registration_attach_pulls_model_landmarks_to_the_scan():
     """registration.attach: shared landmarks become skin material points pulled to the (registered) scan's;
     those the registration rejected stay out."""
     from facemorph.mesh.builders import shell_mesh
-    from facemorph.scan.registration import Transform
+    from facemorph.run.config import config_from_dict
     from facemorph.run.inputs import _landmarks
     from facemorph.run.model import Model as _Model
-    from facemorph.run.config import config_from_dict
+    from facemorph.scan.registration import Transform
 
     host = shell_mesh((4, 3, 1))
     t = host.tessellate("skin", 2)

@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from facemorph import MeshError
-from facemorph.mesh.builders import shell_mesh
 from facemorph.fit import FitOptions, _data_blocks, _metric, _prepare, fit_surface
 from facemorph.fit.objective import (
     gauss_newton_blocks,
@@ -20,6 +19,7 @@ from facemorph.fit.objective import (
     volume_smoothing_term,
 )
 from facemorph.fit.projection import SurfaceTracker, project_to_faces
+from facemorph.mesh.builders import shell_mesh
 from facemorph.mesh.synthetic import make_case
 
 

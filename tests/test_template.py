@@ -12,15 +12,14 @@ import math
 
 import numpy as np
 import pytest
-
-from facemorph.config import ConfigError
 import torch
 import trimesh
 
 from facemorph import FacemorphError
+from facemorph.config import ConfigError
+from facemorph.fit.projection import project_to_faces
 from facemorph.hostmesh import embed
 from facemorph.io.exformat import read_ex
-from facemorph.fit.projection import project_to_faces
 from facemorph.template import (
     MUSCLE_NAMES,
     FaceModel,
@@ -229,8 +228,8 @@ def test_model_landmarks_from_a_user_file_place_the_model(fsaverage, tmp_path):
     import yaml
 
     from facemorph.io.landmarks import write_landmarks
-    from facemorph.run.model import load_model as _load_model
     from facemorph.run.config import load_config
+    from facemorph.run.model import load_model as _load_model
 
     _, default = fsaverage
     pos0 = default.landmark_positions()
@@ -417,8 +416,8 @@ def test_swapped_left_right_landmarks():
 def test_fsaverage_landmarks_fall_back_to_proportions_without_the_mean_face(monkeypatch, caplog):
     """The atlas landmarks need menpo3d's mean face (fetched from PyPI); without it the model is built with
     its landmarks from proportions, and says so once."""
-    from facemorph.io import data
     from facemorph.errors import FacemorphError
+    from facemorph.io import data
     from facemorph.template import fsaverage_face_model
 
     def unavailable(*a, **k):

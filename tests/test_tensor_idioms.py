@@ -9,8 +9,8 @@ import io
 import pytest
 import torch
 
-from facemorph.mesh.builders import shell_mesh
 from facemorph.errors import FacemorphError
+from facemorph.mesh.builders import shell_mesh
 
 
 @pytest.fixture(scope="module")

@@ -36,8 +36,8 @@ def cli_fit(args) -> int:
     """``facemorph fit CONFIG [key=value ...] [--resume] [--run-dir DIR] [-q | -v]`` (see :mod:`facemorph.cli`)."""
     from tqdm import tqdm
 
-    from ..run.drivers import run
     from ..run.config import load_config
+    from ..run.drivers import run
 
     overrides = list(args.overrides or ())
     if getattr(args, "threads", None) is not None:

@@ -38,8 +38,8 @@ def _fit_surface_landmarks(args, mesh, group: str, data_markers: dict):
     import torch
 
     from ..fit import Landmarks
-    from ..io.landmarks import read_landmarks
     from ..fit.projection import project_to_faces
+    from ..io.landmarks import read_landmarks
 
     scan = read_landmarks(args.landmarks) if args.landmarks else dict(data_markers)
     if not scan:

@@ -11,8 +11,8 @@ import torch
 from torch import Tensor
 
 from ..errors import MeshError
-from .objective import ElementQuadratic, quadratic_from_points, robust_weights
 from .landmarks import _landmark_form, _landmark_value
+from .objective import ElementQuadratic, quadratic_from_points, robust_weights
 from .options import FitOptions
 from .problem import _per_subject_mean, _Problem, _take
 

@@ -12,6 +12,7 @@ from torch import Tensor
 
 from ..errors import MeshError, check_shape
 from ..mesh import HermiteMesh, det3, gauss_dx_dxi
+from .hessian import GN_ORDER
 from .objective import (
     ElementQuadratic,
     length_scale,
@@ -22,7 +23,6 @@ from .objective import (
     volume_smoothing_term,
     volume_terms,
 )
-from .hessian import GN_ORDER
 from .options import FitOptions
 
 

@@ -12,9 +12,6 @@ import torch
 from torch import Tensor
 
 from ..errors import MeshError
-from .lbfgs import lbfgs
-from .objective import ElementQuadratic, volume_terms
-from .precondition import cost
 from .data import (
     _data_blocks,
     _data_form,
@@ -31,7 +28,10 @@ from .data import (
 )
 from .hessian import REFACTOR_FLOPS, _Preconditioners
 from .landmarks import _landmark_form, _landmark_tensors, landmark_report
+from .lbfgs import lbfgs
+from .objective import ElementQuadratic, volume_terms
 from .options import FitError, FitOptions, FitResult, predicted_rms_change, stop_reason
+from .precondition import cost
 from .problem import _prepare, _Problem
 
 log = logging.getLogger("facemorph.fit")  # the name the fit's log lines have always carried

@@ -9,9 +9,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..mesh import hermite
 from ..errors import MeshError, check_shape
-from ..mesh import HermiteMesh
+from ..mesh import HermiteMesh, hermite
 
 __all__ = ["DERIV_MULTI", "EXP1", "EXP2", "EXP3", "IDX1", "ORDER", "PARTITIONS", "HostDerivatives",
            "PhiDerivatives", "deformation_derivatives", "host_derivatives", "host_params", "inverse_derivatives",

@@ -7,8 +7,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..mesh import hermite
-from ..mesh import HermiteMesh
+from ..mesh import HermiteMesh, hermite
 from .derivatives import DERIV_MULTI, EXP1, EXP2, EXP3, ORDER, PARTITIONS
 from .slaves import Rows
 from .sparse import csr_from_rows

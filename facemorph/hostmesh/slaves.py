@@ -8,9 +8,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..mesh import hermite
 from ..errors import MeshError, check_shape
-from ..mesh import HermiteMesh
+from ..mesh import HermiteMesh, hermite
 
 __all__ = ["Rows", "Slave", "TriangleSurface", "as_slave", "point_names"]
 

@@ -261,10 +261,10 @@ def fsaverage_atlas_landmarks(shape=(10, 8, 2), thickness: float = 12.0) -> dict
     import json
     import warnings
 
-    from .atomic import atomic_write_text
-    from ..template.landmark_names import MODEL_LANDMARKS
     from ..scan.registration import RegistrationOptions, register
     from ..template import build_face_model, canonical_landmarks
+    from ..template.landmark_names import MODEL_LANDMARKS
+    from .atomic import atomic_write_text
 
     shape = tuple(int(n) for n in shape)
     key = f"fsaverage-atlas-v{ATLAS_VERSION}-mne{MNE_VERSION}-menpo3d{MENPO3D_VERSION}-{'x'.join(map(str, shape))}-" \

@@ -14,9 +14,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import hermite
 from ..errors import MeshError
-from . import HermiteMesh, MeshGroup
+from . import HermiteMesh, MeshGroup, hermite
 
 __all__ = [
     "structured_mesh",

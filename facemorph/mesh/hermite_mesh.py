@@ -8,9 +8,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import hermite
 from ..errors import InvertedElementError, MeshError, check_shape
 from . import faces as _faces
+from . import hermite
 from . import matrices as _matrices
 from . import state as _state
 from .measure import gauss_basis, gauss_dx_dxi, measure

@@ -8,8 +8,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from . import hermite
 from ..errors import MeshError
+from . import hermite
 
 __all__ = ["basis_matrix", "dof_matrix"]
 

@@ -181,8 +181,8 @@ def _landmarks(cfg: RunConfig, model: Model, scan_lms: dict, transform):
     the scan share, less those the registration rejected, becomes the skin material point closest to the
     model's landmark, pulled to the scan's landmark in the model frame (:class:`facemorph.fit.Landmarks`)."""
     from ..fit import Landmarks
-    from ..io.landmarks import read_name_map
     from ..fit.projection import project_to_faces
+    from ..io.landmarks import read_name_map
 
     mapping = read_name_map(cfg.registration.map) if cfg.registration.map else {}
     scan_by_model = {mapping.get(k, k): np.asarray(v, dtype=np.float64) for k, v in scan_lms.items()}

@@ -10,11 +10,11 @@ functions.
 
 from __future__ import annotations
 
-from .landmark_names import IBUG68_NAMES, LANDMARK_ALIASES, MODEL_LANDMARKS
 from .build import build_face_model
 from .chart import FaceChart
 from .errors import TemplateError
 from .fsaverage import fsaverage_face_model
+from .landmark_names import IBUG68_NAMES, LANDMARK_ALIASES, MODEL_LANDMARKS
 from .landmarks import canonical_landmarks
 from .model import FaceModel
 from .muscles import MUSCLE_NAMES, RingSpec, StrapSpec, muscle_map, muscle_specs

@@ -11,13 +11,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..mesh.builders import structured_mesh
 from ..errors import FacemorphError
-from .landmark_names import MODEL_LANDMARKS
 from ..mesh import HermiteMesh, Marker
+from ..mesh.builders import structured_mesh
 from .chart import FaceChart, field_design, fit_field
 from .errors import TemplateError
 from .frame import choose_frame, nose_azimuth, point_angles
+from .landmark_names import MODEL_LANDMARKS
 from .landmarks import canonical_landmarks
 from .model import FaceModel
 from .muscles import muscle_mesh, muscle_specs

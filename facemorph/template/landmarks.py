@@ -7,8 +7,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from .landmark_names import canonical_name
 from .errors import TemplateError
+from .landmark_names import canonical_name
 
 __all__ = ["canonical_landmarks"]
 

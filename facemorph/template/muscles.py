@@ -10,8 +10,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..mesh.builders import structured_mesh
 from ..mesh import HermiteMesh, MeshGroup
+from ..mesh.builders import structured_mesh
 from .chart import FaceChart
 from .errors import TemplateError
 

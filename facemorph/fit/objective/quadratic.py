@@ -10,9 +10,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ...mesh import hermite
 from ...errors import ConfigError, MeshError
-from ...mesh import HermiteMesh
+from ...mesh import HermiteMesh, hermite
 
 
 @dataclass

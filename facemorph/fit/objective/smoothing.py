@@ -10,9 +10,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ...mesh import hermite
 from ...errors import MeshError
-from ...mesh import HermiteMesh, det3
+from ...mesh import HermiteMesh, det3, hermite
 from .quadratic import ElementQuadratic, _basis
 
 

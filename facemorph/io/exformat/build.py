@@ -8,9 +8,8 @@ import logging
 import numpy as np
 import torch
 
-from ...mesh import hermite
 from ...errors import FileFormatError, MeshError
-from ...mesh import HermiteMesh, Marker, MeshGroup
+from ...mesh import HermiteMesh, Marker, MeshGroup, hermite
 from .records import BASIS_KIND, Element, ElementField, Node, Region, Term, ranges
 
 log = logging.getLogger(__package__)
