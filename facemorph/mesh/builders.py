@@ -15,7 +15,9 @@ import torch
 from torch import Tensor
 
 from ..errors import MeshError
-from . import HermiteMesh, MeshGroup, hermite
+from . import hermite
+from .hermite_mesh import HermiteMesh
+from .parts import MeshGroup
 
 __all__ = [
     "structured_mesh",

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from ..errors import ConfigError
-from . import HermiteMesh
+from .hermite_mesh import HermiteMesh
 
 __all__ = ["shear_y", "shear_z", "compose", "sag_map", "cheek_map", "twist_map", "radial_bulge_map", "twist_bulge_map", "SyntheticCase", "make_case", "sample_surface"]
 

@@ -22,7 +22,7 @@ from .faces import finish_projection, prepare_faces, project_flat
 
 __all__ = ["Embedding", "embed_points"]
 
-log = logging.getLogger("facemorph.fit.projection")  # the name it has always logged under
+log = logging.getLogger("facemorph.fit.projection")  # the package's logger, not the module's
 
 
 class Embedding(NamedTuple):
