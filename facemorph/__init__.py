@@ -1,8 +1,9 @@
 """facemorph: volume-preserving customization of cubic Hermite face models to skin scans.
 
-The math core (``hermite``, ``mesh``, ``projection``, ``objective``, ``fit``, ``hostmesh``) imports torch and
-numpy only; file formats, Open3D, trimesh and pyvista live in ``facemorph.io`` and the edge modules and are
-imported only when used.
+The subpackages, in pipeline order (docs/design.md, "Package map"): mesh → io → scan → fit → hostmesh →
+template → run → batch, population → cli. The math core (``mesh``, ``fit`` with its ``projection`` and
+``objective``, ``hostmesh``) imports torch and numpy only; file formats, Open3D, trimesh and pyvista live in
+``facemorph.io`` and the edge stages and are imported only when used.
 """
 
 from __future__ import annotations

@@ -1,10 +1,8 @@
-"""Population batches: ``facemorph batch CONFIG [key=value ...] [--dry-run] [-q | -v]``.
+"""Batches: ``facemorph batch CONFIG [key=value ...] [--dry-run] [-q | -v]``: one template, many subjects.
 
-One template, many subjects: the single-subject run (:func:`facemorph.run.run`) once per subject of a
-manifest, on a local process pool or a Dask cluster, with a state file (``batch.json``) that makes the batch
-restartable. The batch config, the manifest, the batch directory, reruns, faults and exit codes:
-docs/batch.md. The pipeline, one module a stage: config → manifest → plan → executors (worker) → runner →
-summary; ``facemorph batch`` is :mod:`facemorph.cli.batch`.
+The single-subject run (:func:`facemorph.run.run`) once per subject of a manifest, on a local process pool or
+a Dask cluster, restartable from its state file (``batch.json``); one module a step: config → manifest → plan
+→ executors (worker) → runner → summary. docs/batch.md; the command is :mod:`facemorph.cli.batch`.
 """
 
 from __future__ import annotations

@@ -1,10 +1,9 @@
-"""Volume-preserving surface fitting: ICP rounds × a preconditioned L-BFGS inner solve (the paper's §II.A).
+"""Fitting: volume-preserving surface fits, ICP rounds × a preconditioned L-BFGS solve (the paper's §II.A).
 
-The objective, the rounds and the stopping rule: docs/design.md ("The fitting objective", "The solver").
-One module a part, in the order a fit uses them: options → problem (the fixed set-up) → data and landmarks
-(the data terms) → hessian (the preconditioner) → rounds (the loop) → drivers (``fit_surface[s]``).
-The private names below are re-exported for the tests; a constant is read where it is defined (patch
-``facemorph.fit.rounds.FEASIBILITY_MARGIN``, not ``facemorph.fit.FEASIBILITY_MARGIN``).
+Holds :mod:`.projection` (closest points, inverse map), :mod:`.objective` (the terms), :mod:`.precondition`
+(Gauss–Newton factors), :mod:`.lbfgs` and, in the order a fit uses them, options → problem → data, landmarks
+→ hessian → rounds → drivers (``fit_surface[s]``); docs/design.md, "The solver". Torch and numpy only. Private
+names are re-exported for the tests; patch a constant where it is defined (``facemorph.fit.rounds``).
 """
 
 from .data import _data_blocks as _data_blocks

@@ -1,8 +1,9 @@
-"""Host-mesh transfer: carry a host mesh's deformation into embedded (slave) meshes, points and surfaces.
+"""Host-mesh transfer, after the fit: carry a host mesh's deformation into embedded (slave) meshes and points.
 
-A slave's points get material coordinates (e, ξ) in the reference host once; every slave parameter is then
-one fixed sparse combination of the deformed host's parameters, exact to third order (docs/design.md,
-"Host-mesh transfer"). Imports torch and numpy only.
+A slave's points get material coordinates (e, ξ) in the reference host once (:mod:`.build`, :mod:`.embedded`);
+every slave parameter is then one fixed sparse combination of the deformed host's parameters, exact to third
+order (:mod:`.derivatives`, :mod:`.slaves`, :mod:`.matrix`, :mod:`.sparse`; docs/design.md, "Host-mesh
+transfer"). Imports torch and numpy only.
 """
 
 from .build import embed, embed_many

@@ -1,6 +1,7 @@
-"""File input and output: Zinc EX (:mod:`.exformat`), VTK / triangle-mesh export (:mod:`.meshes`).
-
-Submodules are imported lazily, so ``import facemorph.io`` needs none of the optional dependencies.
+"""Files, for every stage: Zinc EX (:mod:`.exformat`), scans (:mod:`.scans`), landmarks (:mod:`.landmarks`),
+point files (:mod:`.points`), VTK / triangle-mesh export (:mod:`.meshes`), atomic writes (:mod:`.atomic`) and
+the real faces fetched from PyPI at run time (:mod:`.data`). Submodules are imported lazily, so
+``import facemorph.io`` needs none of the optional dependencies.
 """
 
 from __future__ import annotations

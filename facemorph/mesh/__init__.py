@@ -1,6 +1,9 @@
-"""Cubic Hermite (and multilinear) meshes as batched tensors: :class:`HermiteMesh`, parameters ``(..., P, 3)``
-plus a topology shared by the batch, centred on the element DOF map (docs/design.md, "Mesh core").
-Imports torch and numpy only. ``_mesh_from_state`` is here because ``torch.save`` pickles meshes by that name.
+"""The mesh core: cubic Hermite (and multilinear) meshes as batched tensors, torch and numpy only.
+
+:mod:`.hermite` the 1-D bases, tensor products and Gauss rules; :class:`HermiteMesh` (:mod:`.hermite_mesh`, with
+parts, measure, faces, matrices, state): parameters ``(..., P, 3)`` over a shared topology (docs/design.md,
+"Mesh core"); :mod:`.builders` boxes, shells, structured maps; :mod:`.synthetic` exactly volume-preserving
+test deformations. ``_mesh_from_state`` is here because ``torch.save`` pickles meshes by that name.
 """
 
 from .hermite_mesh import HermiteMesh

@@ -1,10 +1,9 @@
-"""YAML-configured, resumable fitting runs: ``facemorph fit CONFIG [key=value ...] [--resume]``.
+"""Runs: ``facemorph fit CONFIG [key=value ...] [--resume]``, one subject through the pipeline, resumable.
 
-:func:`run` takes a config through model → scan (→ registration) → surface fit → host-mesh transfer →
-outputs and records it in a run directory; :func:`run_many` fits several runs of one template as one batched
-problem. The run directory, rounds and resuming: docs/run.md. One module a stage: model → inputs →
-directory (and its checkpoint) → rounds → outputs and metrics, driven by drivers; ``facemorph fit``'s printing
-part is :mod:`facemorph.cli.fit`.
+:func:`run` takes a config (:mod:`.config`: YAML → :class:`RunConfig`) through model → inputs (scan,
+registration) → rounds (the fit) → outputs and metrics (transfer, files), recorded in a run directory
+(:mod:`.directory`; :mod:`.rundir`: which files are facemorph's, the lock); :func:`run_many` fits several runs
+of one template as one batch. docs/run.md; ``facemorph fit``'s printing part is :mod:`facemorph.cli.fit`.
 """
 
 from __future__ import annotations

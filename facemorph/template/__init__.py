@@ -1,11 +1,9 @@
 """The face model: a tricubic Hermite soft-tissue continuum built on a head or face surface, with muscles of
-facial expression embedded in it and landmarks as material points.
+facial expression embedded in it and landmarks as material points (docs/design.md, "The face model").
 
-:func:`build_face_model` builds one on any surface (mm), :func:`fsaverage_face_model` on MNE's fsaverage
-head; how (the chart, the region, the muscles, the landmarks) is ``docs/design.md``, "The face model".
-Landmark names are those of :mod:`facemorph.template.landmark_names`. ``python -m facemorph.template OUTDIR`` writes
-the fsaverage model. The package imports torch and numpy at the top; scipy (already a dependency) inside
-functions.
+:func:`build_face_model` builds one on any surface (mm), :func:`fsaverage_face_model` on MNE's fsaverage head
+(``python -m facemorph.template OUTDIR``); :mod:`.landmark_names` is the landmark vocabulary the stages share.
+Torch and numpy at the top; scipy (already a dependency) inside functions.
 """
 
 from __future__ import annotations
