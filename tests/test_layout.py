@@ -1,0 +1,49 @@
+"""The package map (docs/design.md, "Package map"): one folder a pipeline stage, each saying what it is, and a
+math core that imports torch and numpy only."""
+
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import facemorph
+
+PACKAGE = Path(facemorph.__file__).parent
+
+#: The stage folders, in pipeline order.
+STAGES = ["mesh", "io", "scan", "fit", "hostmesh", "template", "run", "batch", "population", "cli"]
+
+#: The math core: importing these loads no facemorph module outside them (errors aside) and, of the
+#: third-party packages, none of the edge's.
+CORE = ["facemorph", "facemorph.mesh", "facemorph.mesh.builders", "facemorph.mesh.synthetic", "facemorph.fit",
+        "facemorph.hostmesh"]
+EDGE = ["open3d", "trimesh", "pyvista", "matplotlib", "scipy", "yaml", "mne", "kornia", "dask", "facemorph.io",
+        "facemorph.scan", "facemorph.template", "facemorph.run", "facemorph.cli"]
+
+
+def test_the_top_level_is_the_stages_and_the_cross_cutting_modules():
+    folders = sorted(p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists())
+    modules = sorted(p.name for p in PACKAGE.glob("*.py"))
+    assert folders == sorted(STAGES)
+    assert modules == ["__init__.py", "__main__.py", "config.py", "errors.py", "resources.py", "threads.py", "vis.py"]
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_every_stage_says_what_it_is(stage):
+    doc = ast.get_docstring(ast.parse((PACKAGE / stage / "__init__.py").read_text(encoding="utf-8")))
+    assert doc and 2 <= len(doc.strip().splitlines()) <= 6, f"facemorph/{stage}/__init__.py: a 2-6 line docstring"
+
+
+def test_the_math_core_imports_torch_and_numpy_only():
+    code = ("import json, sys\n" + "".join(f"import {m}\n" for m in CORE)
+            + "print(json.dumps(sorted(sys.modules)))")
+    loaded = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    allowed = ("facemorph.errors", "facemorph.mesh", "facemorph.fit", "facemorph.hostmesh")
+    stray = [m for m in loaded if m.startswith("facemorph.") and not any(m == a or m.startswith(a + ".") for a in allowed)]
+    assert not stray, stray
+    assert not [m for m in loaded if any(m == e or m.startswith(e + ".") for e in EDGE)]
