@@ -1,7 +1,7 @@
 """Population-batch throughput: subjects per minute of ``facemorph batch`` against workers and batching.
 
 Prints ONE JSON line. A workspace of ``--subjects`` S subjects is written as real files: the builtin shell
-model (:func:`facemorph.run.shell_face_model`, ``--shape``) as EX files, each subject a PLY scan of a
+model (:func:`facemorph.runs.shell_face_model`, ``--shape``) as EX files, each subject a PLY scan of a
 synthetic sag (even k) or cheek (odd k) case of that shell (seed k, scaled by 1 + 0.005 k, 0.1 mm noise,
 ``--points`` points), a ``subjects.csv`` manifest and a ``batch.yaml`` (registration off, no figures, EX
 outputs, ``fit.max_outer`` = ``--rounds``). Two parts, each measured against its reference in the same run:
@@ -10,7 +10,7 @@ outputs, ``fit.max_outer`` = ``--rounds``). Two parts, each measured against its
   plan, spawn the pool, read model and scans, fit, transfer the muscles, write every output, summary), once
   per configuration, each into its own output directory: the local process pool with ``workers=1`` (the
   reference) and ``workers=2`` (1 thread each), and ``batched=S/2`` and ``batched=S`` with ``workers=1``
-  (one process; B subjects fitted as one batched problem, :func:`facemorph.run.run_many`). Reported per
+  (one process; B subjects fitted as one batched problem, :func:`facemorph.runs.run_many`). Reported per
   configuration: wall time, CPU time (this process and its reaped worker processes), subjects per minute,
   and the largest difference of any subject's fitted parameters (``checkpoint.pt``) from the reference;
   also the largest difference between the reference and an in-process :func:`facemorph.fit.fit_surface`
@@ -51,7 +51,7 @@ from facemorph.fit import fit_surface, fit_surfaces
 from facemorph.io.exformat import read_ex, write_ex
 from facemorph.io.scans import Scan, read_scan, write_scan
 from facemorph.mesh.synthetic import make_case
-from facemorph.run import shell_face_model
+from facemorph.runs import shell_face_model
 
 QUICK = {"subjects": 2, "points": 200, "shape": [4, 3, 1], "rounds": 2, "max_inner": 20}
 BATCH_SIZES = (1, 2, 4, 8)

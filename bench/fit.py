@@ -116,8 +116,8 @@ def _real(threads, device=None):
     import torch
 
     from facemorph.fit import fit_surface
-    from facemorph.run import prepare
-    from facemorph.run.config import load_config
+    from facemorph.runs import prepare
+    from facemorph.runs.config import load_config
 
     torch.set_num_threads(threads)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

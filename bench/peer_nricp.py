@@ -13,7 +13,7 @@ The problem
     *Model*: ``facemorph.template.fsaverage_face_model()`` (the MRI-derived fsaverage head of the mne wheel,
     docs/design.md#data-sources; host 10 × 8 × 2 tricubic elements, 80 skin faces, 7 muscles, 11 skin landmarks). Fallback
     (``--model shell``, or ``auto`` when ``facemorph.template`` does not import): the builtin shell model of
-    :func:`facemorph.run.shell_face_model`, whose landmarks are *derived*: James's landmarks placed in the
+    :func:`facemorph.runs.shell_face_model`, whose landmarks are *derived*: James's landmarks placed in the
     shell's frame by their anatomical frame (eye corners, nasion, chin), then the closest skin material points.
     *Landmarks*: :data:`MODEL_TO_IBUG`, an explicit map from the model's canonical names to James's iBUG
     names; only names both have are used (all 11 of fsaverage's: nasion, pronasale, subnasale, stomion =
@@ -199,7 +199,7 @@ def shell_case(scan_landmarks: dict) -> FaceCase:
     import torch
 
     from facemorph.fit.projection import project_to_faces
-    from facemorph.run import shell_face_model
+    from facemorph.runs import shell_face_model
 
     host, muscles = shell_face_model((8, 6, 1))
     R, c = _anatomical_frame(scan_landmarks)
@@ -211,7 +211,7 @@ def shell_case(scan_landmarks: dict) -> FaceCase:
     with torch.no_grad():
         pr = project_to_faces(host, torch.as_tensor(Q), group=GROUP)
     lms = {k: (int(pr.elements[i]), pr.xi[i].numpy().copy()) for i, k in enumerate(SHELL_LANDMARKS)}
-    return FaceCase(host, muscles, lms, "builtin shell (facemorph.run.shell_face_model (8, 6, 1)); fallback",
+    return FaceCase(host, muscles, lms, "builtin shell (facemorph.runs.shell_face_model (8, 6, 1)); fallback",
                     {k: k for k in SHELL_LANDMARKS},
                     ["fallback: the model is the builtin shell, not facemorph.template's; its landmarks are "
                      "the closest skin material points to James's landmarks placed in the shell's frame by their "

@@ -1,4 +1,4 @@
-# Shared defaults of the facemorph run configs (included by the others; see facemorph/run/config/ for every key).
+# Shared defaults of the facemorph run configs (included by the others; see facemorph/runs/config/ for every key).
 # Paths in a config file resolve against that file; output.dir against the working directory.
 fit:
   group: skin              # the host's face group fitted to the scan

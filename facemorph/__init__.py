@@ -1,9 +1,12 @@
 """facemorph: volume-preserving customization of cubic Hermite face models to skin scans.
 
 The subpackages, in pipeline order (docs/design.md, "Package map"): mesh → io → scan → fit → hostmesh →
-template → run → batch, population → cli. The math core (``mesh``, ``fit`` with its ``projection`` and
+template → runs → batch, population → cli. The math core (``mesh``, ``fit`` with its ``projection`` and
 ``objective``, ``hostmesh``) imports torch and numpy only; file formats, Open3D, trimesh and pyvista live in
 ``facemorph.io`` and the edge stages and are imported only when used.
+
+The README's main job in four names: ``load_config`` (a YAML run), ``run`` (it, into a run directory),
+``read_mesh`` / ``write_ex`` (the meshes in and out). They load their stage on first use.
 """
 
 from __future__ import annotations
@@ -45,4 +48,32 @@ __all__ = [
     "MeshError",
     "MissingDependencyError",
     "OutsideHostError",
+    "load_config",
+    "run",
+    "read_mesh",
+    "write_ex",
 ]
+
+# name -> (module, attribute): the edge stages (YAML, file formats, the run driver), imported on first use so
+# that ``import facemorph`` loads the torch + numpy core only.
+_LAZY = {
+    "load_config": ("facemorph.runs.config", "load_config"),
+    "run": ("facemorph.runs", "run"),
+    "read_mesh": ("facemorph.io", "read_mesh"),
+    "write_ex": ("facemorph.io.exformat", "write_ex"),
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        value = getattr(importlib.import_module(module), attr)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'facemorph' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

@@ -113,7 +113,7 @@ def surface_error_field(mesh: HermiteMesh, points, group: str | None = "skin", k
     return field
 
 
-#: Alias used by :mod:`facemorph.run` for the fitted surface's ``projection_error`` point data.
+#: Alias used by :mod:`facemorph.runs` for the fitted surface's ``projection_error`` point data.
 skin_error_values = surface_error_field
 
 

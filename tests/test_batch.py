@@ -26,7 +26,7 @@ from facemorph.cli import main
 from facemorph.io.exformat import read_ex
 from facemorph.io.scans import Scan, write_scan
 from facemorph.mesh.synthetic import make_case
-from facemorph.run import shell_face_model
+from facemorph.runs import shell_face_model
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -315,7 +315,7 @@ def test_bad_config_or_manifest_exits_2_naming_file_and_line(case, tmp_path, cap
 
 
 def test_batched_fitting_gives_the_results_of_the_local_pool(first, tmp_path):
-    """batched=3: subjects fitted three at a time as one batched problem (facemorph.run.run_many) end where
+    """batched=3: subjects fitted three at a time as one batched problem (facemorph.runs.run_many) end where
     the one-subject-per-process pool does; the corrupt scan still fails alone, and s03 (its own
     fit.volume_local) is fitted in its own group."""
     cfg = copy_workspace(first["root"], tmp_path / "ws")
@@ -475,7 +475,7 @@ def test_population_config_loads_as_a_batch_config(tmp_path):
 
 
 def test_manifest_path_overrides_are_relative_to_the_manifest(tmp_path):
-    """Every input-path key of the run config (facemorph.run.config.PATH_KEYS) that a manifest column sets is
+    """Every input-path key of the run config (facemorph.runs.config.PATH_KEYS) that a manifest column sets is
     relative to the manifest: model.landmarks too (the batch's own path-key list once lacked it, so a
     relative one was read against the working directory)."""
     from facemorph.batch import read_manifest
@@ -492,7 +492,7 @@ def test_config_fingerprint_leaves_out_what_it_always_left_out():
     writes and the input paths whose content is hashed, and keeps model.landmarks (as it always did), so an
     earlier batch's done subjects stay done."""
     from facemorph.batch.plan import _fingerprint
-    from facemorph.run.config import config_from_dict
+    from facemorph.runs.config import config_from_dict
 
     fp = _fingerprint(config_from_dict({"model": {"builtin": "shell"}, "scan": {"synthetic": {}}}))
     assert "model.landmarks" in fp and fp["registration.model_landmarks"] == "auto" and "fit.max_outer" in fp

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import yaml
 
-from facemorph.run.config import (
+from facemorph.runs.config import (
     RunConfig,
     ScanConfig,
     SyntheticScan,

@@ -36,7 +36,7 @@ RE_EXPORTS = [
     ("facemorph", "OutsideHostError"),
     ("facemorph", "FitError"),
     ("facemorph.config", "ConfigError"),
-    ("facemorph.run.config", "ConfigError"),
+    ("facemorph.runs.config", "ConfigError"),
     ("facemorph.resources", "ResourceError"),
     ("facemorph.fit", "FitError"),
     ("facemorph.fit.options", "FitError"),

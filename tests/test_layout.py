@@ -4,6 +4,7 @@ math core that imports torch and numpy only."""
 from __future__ import annotations
 
 import ast
+import importlib
 import json
 import subprocess
 import sys
@@ -16,14 +17,14 @@ import facemorph
 PACKAGE = Path(facemorph.__file__).parent
 
 #: The stage folders, in pipeline order.
-STAGES = ["mesh", "io", "scan", "fit", "hostmesh", "template", "run", "batch", "population", "cli"]
+STAGES = ["mesh", "io", "scan", "fit", "hostmesh", "template", "runs", "batch", "population", "cli"]
 
 #: The math core: importing these loads no facemorph module outside them (errors aside) and, of the
 #: third-party packages, none of the edge's.
 CORE = ["facemorph", "facemorph.mesh", "facemorph.mesh.builders", "facemorph.mesh.synthetic", "facemorph.fit",
         "facemorph.hostmesh"]
 EDGE = ["open3d", "trimesh", "pyvista", "matplotlib", "scipy", "yaml", "mne", "kornia", "dask", "facemorph.io",
-        "facemorph.scan", "facemorph.template", "facemorph.run", "facemorph.cli"]
+        "facemorph.scan", "facemorph.template", "facemorph.runs", "facemorph.cli"]
 
 
 def test_the_top_level_is_the_stages_and_the_cross_cutting_modules():
@@ -47,3 +48,32 @@ def test_the_math_core_imports_torch_and_numpy_only():
     stray = [m for m in loaded if m.startswith("facemorph.") and not any(m == a or m.startswith(a + ".") for a in allowed)]
     assert not stray, stray
     assert not [m for m in loaded if any(m == e or m.startswith(e + ".") for e in EDGE)]
+
+
+#: What ``facemorph`` exported before the stages moved (the issue: it keeps every name) and the README's main job.
+PUBLIC = ["__version__", "HermiteMesh", "MeshGroup", "Marker", "project_to_faces", "embed_points", "Projection",
+          "Embedding", "fit_surface", "FitOptions", "FitResult", "FitError", "embed", "embed_many", "Embedded",
+          "FacemorphError", "FileFormatError", "InvertedElementError", "MeshError", "MissingDependencyError",
+          "OutsideHostError"]
+MAIN_JOB = {"load_config": "facemorph.runs.config.load", "run": "facemorph.runs.drivers", "read_mesh": "facemorph.io",
+            "write_ex": "facemorph.io.exformat.write"}
+
+
+def test_the_public_api_keeps_its_names_and_gains_the_main_jobs():
+    assert set(PUBLIC) | set(MAIN_JOB) <= set(facemorph.__all__)
+    for name in facemorph.__all__:
+        assert getattr(facemorph, name) is not None and name in dir(facemorph)
+    for name, module in MAIN_JOB.items():
+        assert getattr(facemorph, name).__module__ == module
+    with pytest.raises(AttributeError, match="no attribute 'nonesuch'"):
+        facemorph.nonesuch  # noqa: B018
+    # the stage package and the function keep their names apart: facemorph.runs is the package
+    runs = importlib.import_module("facemorph.runs")
+    assert facemorph.run is runs.run and callable(facemorph.run)
+
+
+def test_the_main_job_names_load_their_stage_on_first_use():
+    code = ("import sys, facemorph; before = 'yaml' in sys.modules or 'facemorph.runs' in sys.modules; "
+            "facemorph.load_config; print(before, 'facemorph.runs' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "True"]

@@ -19,7 +19,7 @@ from facemorph.io.exformat import read_ex, write_ex
 from facemorph.io.landmarks import read_landmarks
 from facemorph.io.scans import read_scan
 from facemorph.mesh.builders import shell_mesh
-from facemorph.run import shell_face_model
+from facemorph.runs import shell_face_model
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -358,7 +358,7 @@ def test_summarize_names_the_subject_out_of_correspondence(affine_batch, tmp_pat
 
 @pytest.fixture(scope="module")
 def real_batch(tmp_path_factory):
-    """Three real runs of the builtin shell (facemorph.run.run) laid out as a batch output folder."""
+    """Three real runs of the builtin shell (facemorph.runs.run) laid out as a batch output folder."""
     root = tmp_path_factory.mktemp("realbatch")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small fits: one thread is as fast, and far faster on a shared, loaded machine
@@ -370,8 +370,8 @@ def real_batch(tmp_path_factory):
 
 
 def _real_runs(root: Path) -> None:
-    from facemorph.run import run
-    from facemorph.run.config import config_from_dict
+    from facemorph.runs import run
+    from facemorph.runs.config import config_from_dict
 
     for i, case in enumerate(["sag", "cheek", "sag"]):
         cfg = config_from_dict({

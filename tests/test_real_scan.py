@@ -95,8 +95,8 @@ def test_a_sparse_scan_does_not_fold_the_face_model():
     """A fifth of james's points (1,279): the first round's line search, allowed to cross the fold boundary
     near it, folded 26 elements (exit 3). A round that folds is now redone with a strict boundary."""
     from facemorph.fit import fit_surface
-    from facemorph.run import prepare
-    from facemorph.run.config import load_config
+    from facemorph.runs import prepare
+    from facemorph.runs.config import load_config
 
     cfg = load_config(CONFIG)
     inp = prepare(cfg)

@@ -18,8 +18,8 @@ import yaml
 from facemorph.cli import main
 from facemorph.config import ConfigError
 from facemorph.io.exformat import read_ex, write_ex
-from facemorph.run import run, shell_face_model
-from facemorph.run.config import config_from_dict, dump_config, load_config
+from facemorph.runs import run, shell_face_model
+from facemorph.runs.config import config_from_dict, dump_config, load_config
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 DEMO = CONFIGS / "demo.yaml"
@@ -139,10 +139,10 @@ def test_shipped_configs_load(name):
 
 @pytest.mark.parametrize("name", ["real_scan.yaml", "morph_subject.yaml"])
 def test_face_model_configs_say_what_is_missing(name, tmp_path, capsys, monkeypatch):
-    import facemorph.run.model
+    import facemorph.runs.model
 
     monkeypatch.setitem(sys.modules, "facemorph.template", None)  # as in an installation without the face model
-    monkeypatch.setattr(facemorph.run.model, "_BUILTIN_CACHE", {})  # nor one built by an earlier test in this process
+    monkeypatch.setattr(facemorph.runs.model, "_BUILTIN_CACHE", {})  # nor one built by an earlier test in this process
     rc = main(["fit", str(CONFIGS / name), "--run-dir", str(tmp_path / "run")])
     err = capsys.readouterr().err
     assert rc == 2 and "facemorph.template" in err and "model.builtin: fsaverage" in err
@@ -353,8 +353,8 @@ def test_run_from_mesh_files(tmp_path):
 def test_synthetic_scale_makes_another_subject():
     """``scan.synthetic.scale``: the scan, the attachment targets and the truth are scaled about the host's
     centre after the deformation."""
-    from facemorph.run import prepare
-    from facemorph.run.inputs import _centre
+    from facemorph.runs import prepare
+    from facemorph.runs.inputs import _centre
 
     base = load_config(DEMO, QUICK)
     a = prepare(base)
@@ -371,9 +371,9 @@ def test_registration_attach_pulls_model_landmarks_to_the_scan():
     """registration.attach: shared landmarks become skin material points pulled to the (registered) scan's;
     those the registration rejected stay out."""
     from facemorph.mesh.builders import shell_mesh
-    from facemorph.run.config import config_from_dict
-    from facemorph.run.inputs import _landmarks
-    from facemorph.run.model import Model as _Model
+    from facemorph.runs.config import config_from_dict
+    from facemorph.runs.inputs import _landmarks
+    from facemorph.runs.model import Model as _Model
     from facemorph.scan.registration import Transform
 
     host = shell_mesh((4, 3, 1))
@@ -401,7 +401,7 @@ def test_registration_attach_pulls_model_landmarks_to_the_scan():
 def test_run_many_fits_subjects_as_one_batch_like_separate_runs(tmp_path):
     """run_many: three subjects (sag, cheek, a scaled sag) fitted as one batched problem end where three
     separate runs do; a subject with a missing scan file gets its error and the others finish."""
-    from facemorph.run import run_many
+    from facemorph.runs import run_many
 
     subjects = [["scan.synthetic.case=sag", "scan.synthetic.seed=1"],
                 ["scan.synthetic.case=cheek", "scan.synthetic.seed=2", "scan.synthetic.points=1200"],

@@ -228,8 +228,8 @@ def test_model_landmarks_from_a_user_file_place_the_model(fsaverage, tmp_path):
     import yaml
 
     from facemorph.io.landmarks import write_landmarks
-    from facemorph.run.config import load_config
-    from facemorph.run.model import load_model as _load_model
+    from facemorph.runs.config import load_config
+    from facemorph.runs.model import load_model as _load_model
 
     _, default = fsaverage
     pos0 = default.landmark_positions()

@@ -15,7 +15,7 @@ from facemorph import vis  # noqa: E402
 from facemorph.fit import FitOptions, fit_surface  # noqa: E402
 from facemorph.hostmesh import embed_many  # noqa: E402
 from facemorph.mesh.synthetic import make_case, sample_surface  # noqa: E402
-from facemorph.run import shell_face_model  # noqa: E402
+from facemorph.runs import shell_face_model  # noqa: E402
 
 
 def _picture(path, min_bytes: int = 15_000) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Batches: ``facemorph batch CONFIG [key=value ...] [--dry-run] [-q | -v]``: one template, many subjects.
 
-The single-subject run (:func:`facemorph.run.run`) once per subject of a manifest, on a local process pool or
+The single-subject run (:func:`facemorph.runs.run`) once per subject of a manifest, on a local process pool or
 a Dask cluster, restartable from its state file (``batch.json``); one module a step: config → manifest → plan
 → executors (worker) → runner → summary. docs/batch.md; the command is :mod:`facemorph.cli.batch`.
 """

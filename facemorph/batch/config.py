@@ -12,7 +12,7 @@ from typing import Any
 
 from ..config import ConfigError, apply_overrides, load_yaml, parse_overrides
 from ..errors import FileFormatError
-from ..run.config import expand_path
+from ..runs.config import expand_path
 
 #: Run-config keys a manifest may not set (the batch sets them per subject).
 RESERVED = ("scan.path", "scan.landmarks", "scan.dataset", "scan.synthetic", "output.dir", "output.overwrite",
@@ -160,7 +160,7 @@ def load_run_config(bc: BatchConfig):
     Raises:
         ConfigError (naming the batch config's ``run`` key and the run config's file and key), FileFormatError.
     """
-    from ..run import config as rc
+    from ..runs import config as rc
 
     at = bc.at("run")
     stem = Path(bc.source).stem if bc.source else "batch"

@@ -16,7 +16,7 @@ import yaml
 
 from ..config import ConfigError, load_yaml
 from ..errors import FileFormatError
-from ..run.config import (
+from ..runs.config import (
     LANDMARK_WORDS,
     expand_path,
     expand_path_value,
@@ -45,7 +45,7 @@ class RunKeys:
     """The dotted keys of a run config (to check manifest columns and override keys)."""
 
     def __init__(self, run_cfg) -> None:
-        from ..run.config import config_to_dict
+        from ..runs.config import config_to_dict
 
         self.tree = config_to_dict(run_cfg)
         self.flat = list(flatten(self.tree))
@@ -72,7 +72,7 @@ class RunKeys:
 
 
 def _resolve_override_paths(ov: Mapping[str, Any], base: Path) -> dict[str, Any]:
-    """A subject's overrides with their input paths (:data:`facemorph.run.config.PATH_KEYS`) made absolute
+    """A subject's overrides with their input paths (:data:`facemorph.runs.config.PATH_KEYS`) made absolute
     against the manifest's folder."""
     out = dict(ov)
     for key, v in ov.items():

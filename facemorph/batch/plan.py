@@ -13,9 +13,9 @@ from typing import Any
 
 from ..config import ConfigError
 from ..io.atomic import atomic_write_text, json_safe
-from ..run import checkpoint_round
-from ..run.config import LANDMARK_WORDS, PATH_KEYS, flatten
-from ..run.rundir import RUN_LOCK, is_temp
+from ..runs import checkpoint_round
+from ..runs.config import LANDMARK_WORDS, PATH_KEYS, flatten
+from ..runs.rundir import RUN_LOCK, is_temp
 from .config import FREE_MAPPINGS, BatchConfig, load_batch_config, load_run_config
 from .manifest import Subject, read_manifest
 from .records import one_line
@@ -148,7 +148,7 @@ class Plan:
 
 def _fingerprint(cfg) -> dict:
     """The flattened resolved run config that decides a subject's results: all but :data:`_UNHASHED_KEYS`."""
-    from ..run.config import config_to_dict
+    from ..runs.config import config_to_dict
 
     flat = flatten(config_to_dict(cfg), stop=FREE_MAPPINGS)
     out = {k: v for k, v in flat.items()
@@ -160,7 +160,7 @@ def _fingerprint(cfg) -> dict:
 
 
 def _inputs(cfg, subject: Subject, cache: dict) -> dict:
-    from ..run.config import input_paths
+    from ..runs.config import input_paths
 
     def dig(p):
         if p not in cache:
@@ -299,7 +299,7 @@ def plan_batch(config: BatchConfig | str | os.PathLike, overrides: Sequence[str]
     Raises:
         ConfigError, FileFormatError, FileNotFoundError: a bad batch config or manifest (exit code 2).
     """
-    from ..run.config import with_overrides
+    from ..runs.config import with_overrides
 
     bc = config if isinstance(config, BatchConfig) else load_batch_config(config, overrides)
     no_resume = False

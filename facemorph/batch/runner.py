@@ -18,8 +18,8 @@ from typing import Any
 
 from ..config import ConfigError
 from ..io.atomic import atomic_write_text, json_safe
-from ..run import LoggerTakeover
-from ..run.rundir import DirLock, foreign_files, mark, prepare_dir
+from ..runs import LoggerTakeover
+from ..runs.rundir import DirLock, foreign_files, mark, prepare_dir
 from .config import BatchConfig
 from .executors import make_executor
 from .plan import STATE_VERSION, Item, Plan, plan_batch, write_state
@@ -104,7 +104,7 @@ class _Signals:
 
 
 def _clean_run_dir(d: Path) -> str | None:
-    """Make a subject directory ready for a fresh run (:func:`facemorph.run.rundir.prepare_dir`: marked, facemorph's
+    """Make a subject directory ready for a fresh run (:func:`facemorph.runs.rundir.prepare_dir`: marked, facemorph's
     earlier outputs removed, nothing else touched); None, or why it cannot (not a facemorph run directory)."""
     try:
         prepare_dir(d, replace=True, what="subject directory")

@@ -146,7 +146,7 @@ def _run_one(task: dict, s: dict) -> dict:
 
 def _run_many(task: dict, subjects: list[dict]) -> list[dict]:
     from .. import run as run_mod
-    from ..run.config import with_overrides
+    from ..runs.config import with_overrides
 
     t0, started = time.perf_counter(), now()
     stop = _stopper(task.get("lock_file"), task["token"])

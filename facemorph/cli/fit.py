@@ -1,4 +1,4 @@
-"""``facemorph fit``: a YAML-configured, resumable fitting run (:mod:`facemorph.run`); its progress lines and
+"""``facemorph fit``: a YAML-configured, resumable fitting run (:mod:`facemorph.runs`); its progress lines and
 its end-of-run summary."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ def round_line(rec: Mapping, max_outer: int | None = None) -> str:
 
 def _report(result) -> None:
     """The end-of-run summary: one line, the metrics table, the landmark table."""
-    from ..run.metrics import landmark_markdown
+    from ..runs.metrics import landmark_markdown
 
     f = result.metrics["fit"]
     print(f"{result.run_dir}: {f['rounds']} round(s){' (converged)' if f['converged'] else ''}"
@@ -36,8 +36,8 @@ def cli_fit(args) -> int:
     """``facemorph fit CONFIG [key=value ...] [--resume] [--run-dir DIR] [-q | -v]`` (see :mod:`facemorph.cli`)."""
     from tqdm import tqdm
 
-    from ..run.config import load_config
-    from ..run.drivers import run
+    from ..runs.config import load_config
+    from ..runs.drivers import run
 
     overrides = list(args.overrides or ())
     if getattr(args, "threads", None) is not None:

@@ -141,7 +141,7 @@ def stop_reason(predicted_decrease: float, rms: float, rms_change: float, opts: 
     (relative), ``"rms_predicted"`` when another round is predicted to change it by at most ``opts.tol``
     (``rms_predicted``: :func:`predicted_rms_change`); None while the fit goes on. Tested in that order. The
     fit's rounds apply it (:class:`~facemorph.fit.rounds.FitRounds`) and so does a run judging a stored round
-    (``facemorph.run.rounds.converged_under``)."""
+    (``facemorph.runs.rounds.converged_under``)."""
     if predicted_decrease <= opts.decrease_tol:
         return "decrease"
     if opts.noise is not None and rms <= opts.noise:

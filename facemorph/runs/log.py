@@ -69,4 +69,4 @@ class RunLog:
 def log_line(d: Path, msg: str, level: str = "INFO") -> None:
     from ..io.atomic import append_line
 
-    append_line(d / "run.log", f"{time.strftime('%Y-%m-%d %H:%M:%S')} {level} facemorph.run: {msg}")
+    append_line(d / "run.log", f"{time.strftime('%Y-%m-%d %H:%M:%S')} {level} facemorph.runs: {msg}")

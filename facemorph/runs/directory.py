@@ -36,7 +36,7 @@ def _latest_run(name: str) -> Path | None:
 
 def choose_run_dir(cfg: RunConfig, run_dir, resume: bool) -> Path:
     """The run directory, checked (nothing is written): one to resume must hold a run; a fresh run's must be
-    missing, empty, or (``output.overwrite``) facemorph's own (:mod:`facemorph.run.rundir`)."""
+    missing, empty, or (``output.overwrite``) facemorph's own (:mod:`facemorph.runs.rundir`)."""
     from .rundir import check_dir, check_resumable
 
     if run_dir is not None:

@@ -33,7 +33,7 @@ def _append_jsonl(path: Path, rec: dict) -> None:
 
 @dataclass
 class ActiveRun:
-    """One subject's run between its start and its finish (facemorph.run.drivers), in memory."""
+    """One subject's run between its start and its finish (facemorph.runs.drivers), in memory."""
 
     cfg: RunConfig
     inp: Inputs
@@ -44,7 +44,7 @@ class ActiveRun:
     converged: bool
     resumed_from: int | None
     t0: float
-    lock: Any = None  # the run directory's facemorph.run.rundir.DirLock, held until the run ends
+    lock: Any = None  # the run directory's facemorph.runs.rundir.DirLock, held until the run ends
     projection: dict | None = None  # the exact projection at ``params`` (fit_surfaces' on_round), when known
 
     @property

@@ -68,7 +68,7 @@ def package_versions() -> dict:
         except metadata.PackageNotFoundError:
             pass
     out["zinc"] = out.get("cmlibs.zinc")
-    root = Path(__file__).resolve().parents[2]  # the checkout holding facemorph/run/
+    root = Path(__file__).resolve().parents[2]  # the checkout holding facemorph/runs/
     if (root / ".git").exists():
         import subprocess
 

@@ -26,7 +26,7 @@ MARKER = ".facemorph-run"
 RUN_LOCK = ".facemorph.lock"
 
 _MESH = ("exf", "vtu", "vtp", "ply", "obj", "stl")
-#: What facemorph writes into a run directory, as POSIX glob patterns relative to it (facemorph.run's
+#: What facemorph writes into a run directory, as POSIX glob patterns relative to it (facemorph.runs's
 #: module notes list the files; ERROR.json is a failed batch subject's).
 OUTPUT_PATTERNS: tuple[str, ...] = (
     MARKER, RUN_LOCK, "config.resolved.yaml", "versions.json", "run.log", "metrics.jsonl", "checkpoint.pt",
