@@ -51,3 +51,22 @@ def test_batch_bench_quick(batch_bench, tmp_path, capsys):
         assert len(r["rounds_batched"]) == len(r["rounds_loop"]) == r["B"]
         assert r["max_abs_param_diff_mm"] <= 1e-3, r
     assert fit["max_abs_param_diff_mm"] <= 1e-3
+
+
+def test_family_bench_one_shell(capsys):
+    """bench/family.py on one curved shell: ONE JSON line, the case's rounds and quality against its floor."""
+    import torch
+
+    bench = load_bench("family")
+    threads = torch.get_num_threads()
+    capsys.readouterr()
+    try:
+        res = bench.main(["--cases", "shell0", "max_outer=3"])  # sets torch's threads to 1
+    finally:
+        torch.set_num_threads(threads)
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0]) == json.loads(json.dumps(res))
+    assert res["bench"] == "family" and res["overrides"] == {"max_outer": "3"}
+    row = res["shell0"]
+    assert row["converged"] and 1 <= row["rounds"] <= 3 and row["cpu_s"] > 0
+    assert 0.98 < row["rms_over_floor"] < 1.02 and abs(row["volume_change_percent"]) < 0.01
