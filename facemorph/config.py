@@ -14,7 +14,7 @@ from typing import Any, TypeVar
 
 from .errors import ConfigError, FileFormatError  # ConfigError re-exported: it lived here
 
-__all__ = ["ConfigError", "parse_overrides", "apply_overrides", "construct", "load_yaml", "MAX_YAML_NODES"]
+__all__ = ["ConfigError", "parse_overrides", "apply_overrides", "check_value", "construct", "load_yaml", "MAX_YAML_NODES"]
 
 T = TypeVar("T")
 
@@ -169,7 +169,11 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
     return out
 
 
-def _check(name: str, tp: Any, value: Any) -> Any:
+def check_value(name: str, tp: Any, value: Any) -> Any:
+    """``value`` checked against the type ``tp`` of option ``name`` (unions and Optional, tuples, finite
+    floats, ints, bools, strings; other types pass) and converted where that is lossless (an int or a numeric
+    string for a float, a list for a tuple); a :class:`ConfigError` naming the option otherwise. The run
+    config's schema shares it."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if tp is Any:
@@ -182,7 +186,7 @@ def _check(name: str, tp: Any, value: Any) -> Any:
             if a is type(None):
                 continue
             try:
-                return _check(name, a, value)
+                return check_value(name, a, value)
             except ConfigError as exc:
                 errors.append(str(exc))
         raise ConfigError(errors[0] if errors else f"{name}: bad value {value!r}")
@@ -192,10 +196,10 @@ def _check(name: str, tp: Any, value: Any) -> Any:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{name} must be a list, got {value!r}")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_check(name, args[0], v) for v in value)
+            return tuple(check_value(name, args[0], v) for v in value)
         if len(value) != len(args):
             raise ConfigError(f"{name} must have {len(args)} entries, got {len(value)}")
-        return tuple(_check(name, a, v) for a, v in zip(args, value))
+        return tuple(check_value(name, a, v) for a, v in zip(args, value))
     if tp is float:
         if isinstance(value, str):
             # YAML 1.1 (PyYAML) reads "1e-5" (no dot) as a string: accept what Python reads as a number.
@@ -246,7 +250,7 @@ def apply_overrides(options: T, overrides: Mapping[str, Any], what: str = "optio
             hint = f"; did you mean {' or '.join(close)}?" if close else f"; known: {', '.join(names)}"
             raise ConfigError(f"{pre}unknown {what} {key!r}{hint}")
         try:
-            changes[key] = _check(key, hints[key], value)
+            changes[key] = check_value(key, hints[key], value)
         except ConfigError as exc:
             raise ConfigError(f"{pre}{exc}") from None
     return construct(lambda **kw: dataclasses.replace(options, **kw), changes, lambda key: pre)

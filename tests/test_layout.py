@@ -77,3 +77,32 @@ def test_the_main_job_names_load_their_stage_on_first_use():
             "facemorph.load_config; print(before, 'facemorph.runs' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["False", "True"]
+
+
+def _stage(module: str) -> str:
+    """The stage a dotted module belongs to (``facemorph.fit.projection.closest`` -> ``fit``; a top-level
+    module is its own)."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else parts[0]
+
+
+def test_no_private_name_crosses_a_stage():
+    """A leading underscore is private to its stage: siblings in a stage share them, other stages do not."""
+    crossing = []
+    for f in PACKAGE.rglob("*.py"):
+        rel = f.relative_to(PACKAGE.parent).with_suffix("")
+        here = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
+        pkg = ".".join(rel.parts[:-1])
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            if not isinstance(node, ast.ImportFrom):
+                continue
+            base = node.module or ""
+            if node.level:
+                up = pkg.split(".")[: len(pkg.split(".")) - (node.level - 1)]
+                base = ".".join(up + ([node.module] if node.module else []))
+            if not base.startswith("facemorph"):
+                continue
+            for a in node.names:
+                if a.name.startswith("_") and not a.name.startswith("__") and _stage(base) != _stage(here):
+                    crossing.append(f"{here}: {base}.{a.name}")
+    assert not crossing, crossing

@@ -9,7 +9,7 @@ import typing
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from ...config import ConfigError, _check, construct
+from ...config import ConfigError, check_value, construct
 from ...errors import FacemorphError
 from .schema import (
     _FLAT,
@@ -106,7 +106,7 @@ def _build(cls: type, data: Any, prefix: str, sources: Mapping[str, str]):
         if tp is tuple:  # a bare ``tuple`` annotation (RegistrationOptions.icp_region): any list of names
             value = tuple(value) if isinstance(value, (list, tuple)) else (value,)
         try:
-            checked = _check(dotted, tp, value)
+            checked = check_value(dotted, tp, value)
         except ConfigError as exc:
             raise ConfigError(f"{kw}: {exc}") from None
         _choice(dotted, checked, kw)

@@ -10,7 +10,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from ...config import ConfigError, _check
+from ...config import ConfigError, check_value
 from .build import _build, _choice, _unknown, _validate
 from .layers import _apply_overrides, _load_layers, _record, _resolve_paths
 from .schema import (
@@ -59,7 +59,7 @@ def config_from_dict(
         elif key in known:
             tp = typing.get_type_hints(RunConfig)[key]
             try:
-                kwargs[key] = _check(key, tp, value)
+                kwargs[key] = check_value(key, tp, value)
             except ConfigError as exc:
                 raise ConfigError(f"{_where(srcs, key)}: {exc}") from None
             _choice(key, kwargs[key], _where(srcs, key))
