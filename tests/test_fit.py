@@ -204,6 +204,22 @@ def test_batched_fit_equals_one_fit_per_subject(small_subjects, data, sliding):
         assert rb.metrics["points"] == len(c.points) and rb.metrics["batch_size"] == 3
 
 
+def test_a_batch_subject_without_normals_keeps_its_points(small_subjects):
+    """Normals for one subject and none for another: the batch pads the missing ones with zeros, which must
+    read as no normals (every point kept), not as normals failing the angle test (every point dropped)."""
+    from facemorph.fit import fit_surfaces
+
+    mesh, cases = small_subjects
+    opts = FitOptions(max_outer=1)
+    from facemorph.fit.projection import project_to_faces
+
+    normals0 = project_to_faces(mesh, cases[0].points, "skin").normal  # the reference's: every point passes
+    batched = fit_surfaces(mesh, [cases[0].points, cases[1].points], opts, normals=[normals0, None])
+    alone = fit_surface(mesh, cases[1].points, opts)
+    assert batched[1].metrics["points_used"] == alone.metrics["points_used"] == len(cases[1].points)
+    assert batched[0].metrics["points_used"] == len(cases[0].points)
+
+
 def test_batched_fit_isolates_a_failing_subject(small_subjects):
     """A subject whose attachments fold elements fails with its own FitError; the others finish as alone."""
     from facemorph.fit import fit_surfaces

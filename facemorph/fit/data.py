@@ -46,7 +46,8 @@ def _select(proj, opts: FitOptions, base: Tensor, normals: Tensor | None) -> tup
     extends past the model there: neck, ears, hair) all of them are excluded. σ is the interior points'
     robust scale (1.4826 × their median distance: on the reference it includes the misfit; at least
     ``noise`` when given).
-    The normal test drops points whose normal is more than ``normal_angle`` from the surface's. The
+    The normal test drops points whose normal is more than ``normal_angle`` from the surface's (a zero
+    normal, as a batch pads a subject given without normals, is no normal: its point is kept). The
     selection is not revisited by later rounds: a fit that could drop the points it fits worst would slide
     its surface away from them.
     """
@@ -84,8 +85,10 @@ def _select(proj, opts: FitOptions, base: Tensor, normals: Tensor | None) -> tup
             keep_edge = onb
     w = w * (~proj.on_boundary | keep_edge).to(w)
     if normals is not None and opts.normal_angle is not None:
-        cos = (normals * proj.normal).sum(-1) / normals.norm(dim=-1).clamp(min=1e-300)
-        w = w * (cos >= math.cos(math.radians(opts.normal_angle))).to(w)
+        nn = normals.norm(dim=-1)
+        cos = (normals * proj.normal).sum(-1) / nn.clamp(min=1e-300)
+        # A zero normal is none (a batch pads the subjects given without normals with zeros): no test.
+        w = w * ((cos >= math.cos(math.radians(opts.normal_angle))) | (nn == 0)).to(w)
     return w, (keep_edge & (w > 0)).sum(-1), (onb & ~keep_edge).sum(-1)
 
 
