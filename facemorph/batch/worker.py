@@ -124,7 +124,7 @@ def run_group(task: dict) -> list[dict]:
 
 
 def _run_one(task: dict, s: dict) -> dict:
-    from .. import run as run_mod
+    from .. import runs as run_mod
 
     t0, started = time.perf_counter(), now()
     stop = _with_lines(_stopper(task.get("lock_file"), task["token"]), s["id"], task.get("on_round"))
@@ -145,7 +145,7 @@ def _run_one(task: dict, s: dict) -> dict:
 
 
 def _run_many(task: dict, subjects: list[dict]) -> list[dict]:
-    from .. import run as run_mod
+    from .. import runs as run_mod
     from ..runs.config import with_overrides
 
     t0, started = time.perf_counter(), now()
