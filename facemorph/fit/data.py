@@ -6,15 +6,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 from ..errors import MeshError
-from .landmarks import _landmark_form, _landmark_value
+from .landmarks import _landmark_form, _landmark_value, _LandmarkTerm
 from .objective import ElementQuadratic, quadratic_from_points, robust_weights
 from .options import FitOptions
 from .problem import _per_subject_mean, _Problem, _take
+
+if TYPE_CHECKING:
+    from .projection import Projection
 
 
 def projection_metrics(proj, weights: Tensor | None = None) -> dict:
@@ -148,7 +152,7 @@ class _SurfaceData:
     def proj(self):
         return self.tracker.projection()
 
-    landmarks: ElementQuadratic | None = None  # the round's landmark term (_landmark_form)
+    landmarks: _LandmarkTerm | None = None  # the round's landmark term (_landmark_form, data="surface")
 
     def __call__(self, u: Tensor) -> Tensor:
         self.tracker.update(u)
@@ -209,9 +213,11 @@ def _data_term(prob: _Problem, state: _Round):
     term added where there are landmarks."""
     lm = _landmark_form(prob, state)
     if prob.opts.data == "surface":
+        assert lm is None or isinstance(lm, _LandmarkTerm)  # _landmark_form's term for data="surface"
         d = _SurfaceData(prob, state.proj, state.w)
         d.landmarks = lm
         return d
+    assert lm is None or isinstance(lm, ElementQuadratic)  # _landmark_form's form for data="point"
     form = _data_form(prob, state.proj, state.w)
     return form if lm is None else form + lm
 
@@ -221,7 +227,7 @@ class _Round:
     """The state between rounds: parameters, the exact projection and weights there, and the data RMS."""
 
     u: Tensor  # (B, P, 3)
-    proj: object
+    proj: Projection
     w: Tensor
     metrics: list[dict]
     lm_weights: Tensor | None = None  # (B, K) the landmarks' weights in the round that starts here
@@ -232,6 +238,7 @@ def _measure(prob: _Problem, u: Tensor, previous: _Round | None = None) -> _Roun
     before, whose projection seeds the Newton solves: the same minima, found in fewer steps)."""
     from .projection import project_to_faces
 
+    assert prob.selected is not None, "the points in use are chosen (FitRounds) before any round is measured"
     with torch.no_grad():
         mesh = prob.ref.with_params(u)
         start = None if previous is None else previous.proj
@@ -239,8 +246,8 @@ def _measure(prob: _Problem, u: Tensor, previous: _Round | None = None) -> _Roun
             # One subject: only the points in use are projected; the others keep their earlier projection.
             idx = torch.nonzero(prob.selected[0] > 0).reshape(-1)
             sub = project_to_faces(mesh, prob.pts[:, idx], faces=prob.faces, resolution=prob.opts.resolution,
-                                   start=_take(start, idx))
-            p = type(start)(*[f.index_copy(1, idx, q) for f, q in zip(start, sub)])
+                                   start=_take(previous.proj, idx))
+            p = type(previous.proj)(*[f.index_copy(1, idx, q) for f, q in zip(previous.proj, sub)])
         else:
             p = project_to_faces(mesh, prob.pts, faces=prob.faces, resolution=prob.opts.resolution, start=start)
     w = _weights(p, prob.opts, prob.selected)
@@ -270,5 +277,6 @@ def _restore_projection(prob: _Problem, state: _Round, stored) -> _Round:
                                 f"{tuple(fields[k][b, :n].shape)}")
             fields[k][b, :n] = t
     proj = type(state.proj)(*fields)
+    assert prob.selected is not None, "the points in use are chosen (FitRounds) before a projection is restored"
     w = _weights(proj, prob.opts, prob.selected)
     return _Round(state.u, proj, w, [projection_metrics(proj.distance[b], w[b]) for b in range(prob.B)])

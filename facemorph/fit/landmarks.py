@@ -91,6 +91,7 @@ def _landmark_tensors(prob: _Problem, landmarks, p_ref) -> tuple | None:
     t = torch.zeros(B, K, 3, dtype=dt, device=dev)
     count = torch.zeros(B, K, dtype=dt, device=dev)
     r = prob.opts.landmark_radius
+    assert prob.selected is not None, "the points in use are chosen (FitRounds) before the landmarks' counts"
     for b, lm in enumerate(landmarks):
         if lm is None or len(lm) == 0:
             continue
@@ -166,8 +167,9 @@ class _LandmarkTerm:
         return flat.index_add(0, key, blocks).reshape(H.shape)
 
 
-def _landmark_value(prob: _Problem, lm: ElementQuadratic, u: Tensor) -> Tensor:
+def _landmark_value(prob: _Problem, lm: ElementQuadratic | _LandmarkTerm, u: Tensor) -> Tensor:
     """The landmark term at ``u`` ``(B,)`` from its points (see :func:`_landmark_form`)."""
+    assert lm.direct is not None, "a landmark form carries its points (_landmark_form sets direct)"
     el, xi, t, w = lm.direct
     x = prob.ref.evaluate(el, xi, params=u) if u.shape[0] > 1 else prob.ref.evaluate(el[0], xi[0], params=u[0])[None]
     r = x - t

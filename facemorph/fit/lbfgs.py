@@ -25,8 +25,8 @@ class LBFGSInfo:
     iterations: Tensor  # (B,) long
     converged: Tensor  # (B,) bool: stopped by the tolerance (not by max_iter or a failed line search)
     f: Tensor  # (B,)
-    decrement: Tensor | None = None  # (B,) predicted remaining decrease ½ gᵀ H g at the returned point
-    g: Tensor | None = None  # (B, n) gradient at the returned point
+    decrement: Tensor  # (B,) predicted remaining decrease ½ gᵀ H g at the returned point
+    g: Tensor  # (B, n) gradient at the returned point
     feas: Tensor | None = None  # (B,) feasibility measure there, when fun returns one
 
     def at_end(self) -> tuple[Tensor, ...]:
@@ -169,6 +169,7 @@ def lbfgs(
             evals += 1
             fin = torch.isfinite(ft) & torch.isfinite(gt).all(-1)
             if feas_t is not None:
+                assert feas is not None, "fun returned a feasibility measure here but not at the start"
                 fin &= (feas_t > 0) | (feas <= margin)
             armijo = need & fin & (ft <= f + c1 * t * gd)
             better = armijo & (~have | (ft < f_new))
@@ -176,6 +177,7 @@ def lbfgs(
             f_new = torch.where(better, ft, f_new)
             g_new = torch.where(better[:, None], gt, g_new)
             if feas_t is not None:
+                assert feas_new is not None  # set from feas, checked above
                 feas_new = torch.where(better, feas_t, feas_new)
             have |= better
             gdt = (torch.where(fin[:, None], gt, torch.zeros_like(gt)) * d).sum(-1)
@@ -221,6 +223,7 @@ def lbfgs(
         decrease = f - f_new
         x, f, g = x_new, f_new, g_new
         if feas is not None:
+            assert feas_new is not None  # starts as feas and is only replaced by tensors
             feas = torch.where(moved, feas_new, feas)
         done = moved & (decrease <= 1e-3 * tol * f.abs())
         conv |= done

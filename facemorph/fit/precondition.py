@@ -232,17 +232,18 @@ class SparseLU:
         dg = A.diagonal()
         A = A + sp.diags(np.where(dg > 0, 0.0, 1.0))
         self.d = d
-        self.lu = None
+        lu = None
         for shift in (0.0, 1e-10, 1e-7, 1e-4):
             try:
                 M = A + shift * sp.identity(pattern.n, format="csc") if shift else A
-                self.lu = splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                               options={"SymmetricMode": True})
+                lu = splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                          options={"SymmetricMode": True})
                 break
             except RuntimeError:
                 continue
-        if self.lu is None:
+        if lu is None:
             raise FacemorphError("the Gauss–Newton Hessian is singular even with a diagonal shift")
+        self.lu = lu
 
     def apply(self, g: Tensor) -> Tensor:
         gn = g.detach().cpu().double().numpy()
@@ -262,15 +263,16 @@ class DenseCholesky:
         s = d.sqrt()
         Hs = H / s[:, None] / s[None, :]
         self.s = s
-        self.L = None
+        L = None
         eye = torch.eye(len(s), dtype=H.dtype, device=H.device)
         for shift in (0.0, 1e-10, 1e-7, 1e-4, 1e-2):
             Lc, info = torch.linalg.cholesky_ex(Hs + shift * eye if shift else Hs)
             if int(info) == 0:
-                self.L = Lc
+                L = Lc
                 break
-        if self.L is None:
+        if L is None:
             raise FacemorphError("the Gauss–Newton Hessian is not positive definite even with a diagonal shift")
+        self.L: Tensor = L
 
     def apply(self, g: Tensor) -> Tensor:
         vec = g.dim() == 1

@@ -4,7 +4,8 @@ rows, the quadratic priors (smoothing, attachments) and the Hessian's sparsity p
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -24,6 +25,9 @@ from .objective import (
     volume_terms,
 )
 from .options import FitOptions
+
+if TYPE_CHECKING:
+    from .precondition import HessianPattern
 
 
 def free_rows(mesh: HermiteMesh, fixed: Sequence[str]) -> np.ndarray:
@@ -89,19 +93,20 @@ class _Problem:
     quad: ElementQuadratic  # smoothing (+ attachments), unshifted, (B,)-batched when there are attachments
     attach: ElementQuadratic | None
     smooth: ElementQuadratic
-    pattern: object  # facemorph.fit.precondition.HessianPattern
+    pattern: HessianPattern
     length: float
     k_local: float
     k_global: float
     gn_reference: tuple[Tensor, Tensor, Tensor]  # reference Jacobians at the Gauss–Newton blocks' rule
-    quad_blocks: Tensor | None = None  # the quadratic terms' Hessian as coupled blocks (B or 1, E, 3L, 3L)
     selected: Tensor | None = None  # (B, N) the points in use and their weights (_select), set by fit_surfaces
     lm: tuple | None = None  # landmarks (elements (B, K), xi (B, K, 3), targets (B, K, 3), data counts (B, K))
     edge_counts: tuple | None = None  # kept / excluded points beyond the free edge (B,) each
-    value_rows: Tensor | None = None  # positions among the free rows of the nodes' positions (label 0)
-    node_rows: Tensor | None = None  # the parameter rows of the nodes' positions (label 0)
-    check_dB: Tensor | None = None  # (S, 3, L) first-derivative basis at the inverted-element check's grid
-    check_J0: Tensor | None = None  # (E, S) the reference's det J there
+    # Derived from the fields above by __post_init__:
+    quad_blocks: Tensor = field(init=False)  # the quadratic terms' Hessian as coupled blocks (B or 1, E, 3L, 3L)
+    value_rows: Tensor = field(init=False)  # positions among the free rows of the nodes' positions (label 0)
+    node_rows: Tensor = field(init=False)  # the parameter rows of the nodes' positions (label 0)
+    check_dB: Tensor = field(init=False)  # (S, 3, L) first-derivative basis at the inverted-element check's grid
+    check_J0: Tensor = field(init=False)  # (E, S) the reference's det J there
 
     def __post_init__(self) -> None:
         H = self.quad.coupled_hessian() * (2 * self.quad.scale)

@@ -6,7 +6,8 @@ from __future__ import annotations
 import logging
 import math
 import time
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -27,8 +28,8 @@ from .data import (
     projection_metrics,
 )
 from .hessian import REFACTOR_FLOPS, _Preconditioners
-from .landmarks import _landmark_form, _landmark_tensors, landmark_report
-from .lbfgs import lbfgs
+from .landmarks import _landmark_form, _landmark_tensors, _LandmarkTerm, landmark_report
+from .lbfgs import LBFGSInfo, lbfgs
 from .objective import ElementQuadratic, volume_terms
 from .options import FitError, FitOptions, FitResult, predicted_rms_change, stop_reason
 from .precondition import cost
@@ -71,10 +72,11 @@ def _terms(prob: _Problem, state: _Round, data=None) -> dict[str, Tensor]:
         out["volume_local"] = prob.k_local * l
     if prob.attach is not None:
         out["attachment"] = prob.attach(prob.ref, u)
-    lm = getattr(data, "landmarks", None) if prob.opts.data == "surface" else None
+    lm: ElementQuadratic | _LandmarkTerm | None = getattr(data, "landmarks", None) if prob.opts.data == "surface" else None
     if prob.lm is not None:
         if lm is None:
             lm = _landmark_form(prob, state)
+        assert lm is not None  # _landmark_form gives a term wherever prob.lm is set
         out["landmarks"] = lm(prob.ref, u)
         if prob.opts.data == "point":
             out["data"] = out["data"] - out["landmarks"]  # the point form holds both
@@ -103,7 +105,7 @@ class _RoundEnd(NamedTuple):
     outer: int  # the round's index (0-based)
     t_it: float  # when the round started (perf_counter)
     counts0: list[int]  # the subjects' factorizations before the round
-    info: object  # the L-BFGS run's facemorph.fit.lbfgs info
+    info: LBFGSInfo  # the L-BFGS run's
     reports: dict  # subject -> its inverted-element report at the round's end
     prev: _Round  # the state the round started from
     u: Tensor  # (B, P, 3) the parameters it ended at
@@ -130,7 +132,7 @@ class FitRounds:
         prob, self.u_start = _prepare(mesh, points, opts, weights, normals, attachments, initial, device, dtype)
         self.prob, B = prob, prob.B
         self.B = B
-        self.truth = [None] * B if truth is None else list(truth)
+        self.truth: list[Callable[[Any], float] | None] = [None] * B if truth is None else list(truth)
         self.callback, self.on_round = callback, on_round
         started = any(i is not None for i in (initial or [])) and not bool((self.u_start == prob.u0).all())
         self.landmarks = None if landmarks is None else list(landmarks)
@@ -160,10 +162,11 @@ class FitRounds:
                               for b in range(B)]
         self.kinds: set[str] = set()
         self.truth0 = [None if t is None else float(t(prob.ref)) for t in self.truth]  # the reference's error
-        self.start_eval = None  # fun at the round's start, when the previous round's end test evaluated it
+        # fun at the round's start, when the previous round's end test evaluated it
+        self.start_eval: tuple[Tensor, ...] | None = None
         self.refactor_ok = prob.ref.device.type != "cpu" or cost(prob.pattern) <= REFACTOR_FLOPS
         self.pre: _Preconditioners | None = None
-        self.fun = None  # the round's objective (_objective_fn)
+        self.fun: Callable[[Tensor], tuple[Tensor, ...]] | None = None  # the round's objective (_objective_fn)
         self.rounds = 0
 
     def _who(self, b: int) -> str:
@@ -220,6 +223,7 @@ class FitRounds:
 
     def _lbfgs(self, x, act: Tensor, margin: float, max_iter: int, start):
         opts = self.opts
+        assert self.fun is not None and self.pre is not None, "the round is factored (_factor) before its solve"
         return lbfgs(self.fun, x, max_iter=max_iter, history=opts.history_size, tol=opts.inner_tol, active=act,
                      margin=margin, first_step=1.0, precondition=self.pre.apply, start=start,
                      max_step=self.prob.max_step)
@@ -233,6 +237,7 @@ class FitRounds:
         # volume term's Hessian and the normals move with it): the factor is rebuilt where the step ended
         # and L-BFGS goes on from there. Elsewhere, and where a factorization costs more than a second
         # (large meshes: one factorization a round), the round's factor serves the whole round.
+        assert self.start_eval is not None and self.pre is not None  # set by _factor, which the round starts with
         more = act & ~info.converged & (info.iterations > 0)
         far = (info.f < 0.5 * self.start_eval[0]) & bool(self.refactor_ok)
 
@@ -271,6 +276,7 @@ class FitRounds:
             # the fit fail (_failure).
             log.info("%d subject(s) folded an element in round %d: the round is redone with a strict "
                      "feasibility boundary", int(folded.sum()), outer + 1)
+            assert self.pre is not None  # factored by _factor, which the round starts with
             self.pre.update(prob, state.u, _data_blocks(prob, state.proj, state.w, self.data), folded)
             x_r, info_r = self._solve(folded, 0.0)
             x, info = _merge_solve(x, info, x_r, info_r, folded, add=False)
@@ -287,6 +293,7 @@ class FitRounds:
         prev, self.state = self.state, _measure(prob, u_new, self.state)
         self.data = _data_term(prob, self.state)
         self.start_eval = _objective_fn(prob, self.data)(x)
+        assert self.pre is not None  # factored by _factor, which the round starts with
         dec = 0.5 * (self.start_eval[1] * self.pre.apply(self.start_eval[1])).sum(-1)
         with torch.no_grad():
             tv_all = _terms(prob, self.state, self.data)
@@ -348,6 +355,7 @@ class FitRounds:
     def _record(self, b: int, end: _RoundEnd, tv: dict[str, float], rep, cur) -> dict:
         """Subject ``b``'s history record of the round, with the stopping rule's verdict (``stop_reason``)."""
         prob, info, mb = self.prob, end.info, self.state.metrics[b]
+        assert self.pre is not None and self.start_eval is not None and prob.edge_counts is not None  # set by now
         rms_prev = end.prev.metrics[b]["rms"]
         rel_change = abs(rms_prev - mb["rms"]) / max(rms_prev, 1e-300)
         predicted = float(end.dec[b]) / max(abs(float(self.start_eval[0][b])), 1e-300)
@@ -377,8 +385,9 @@ class FitRounds:
             "factorizations": self.pre.count[b] - end.counts0[b],
             "time_s": time.perf_counter() - end.t_it,
         }
-        if self.truth[b] is not None:
-            rec["material_rms"] = float(self.truth[b](cur))
+        truth = self.truth[b]
+        if truth is not None:
+            rec["material_rms"] = float(truth(cur))
             rec["material_rms_initial"] = self.truth0[b]
         return rec
 

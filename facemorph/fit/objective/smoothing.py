@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 import torch
@@ -154,10 +155,15 @@ def volume_smoothing_term(
     (each element's ξ-derivatives divided by its mean lengths ``⟨‖X,ξᵢ‖⟩``, elements weighted by volume)."""
     pts, w = hermite.gauss_rule(mesh.dim, order, mesh.dtype, mesh.device)
     d = mesh.dim
-    alphas = [float(alpha)] * d if np.ndim(alpha) == 0 else [float(a) for a in alpha]
+    # np.ndim, not isinstance: a NumPy scalar or 0-d tensor is one weight, an array or a tensor one per direction
+    if np.ndim(alpha) == 0:
+        alphas = [float(cast(float, alpha))] * d
+    else:
+        alphas = [float(a) for a in cast(Sequence[float], alpha)]
     if len(alphas) != d:
         raise MeshError(f"alpha must be one weight or {d} (one per ξ direction), got {len(alphas)}")
-    derivs, wts, dirs = [], [], []
+    derivs, wts = [], []
+    dirs: list[tuple[int, ...]] = []
     for i in range(d):
         if alphas[i]:
             a = [0] * d

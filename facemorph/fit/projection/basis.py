@@ -3,6 +3,8 @@ shared by the projection and the embedding (see docs/design.md, "Closest points 
 
 from __future__ import annotations
 
+from typing import Literal, overload
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -97,6 +99,12 @@ def face_blocks(Q: Tensor) -> Tensor:
     return Q.permute(0, 1, 3, 2).reshape(Q.shape[0], 12, 4).contiguous()
 
 
+@overload
+def eval_cell(C: Tensor, xi: Tensor, jac: Literal[True] = True) -> tuple[Tensor, Tensor]: ...
+@overload
+def eval_cell(C: Tensor, xi: Tensor, jac: Literal[False]) -> tuple[Tensor, None]: ...
+@overload
+def eval_cell(C: Tensor, xi: Tensor, jac: bool) -> tuple[Tensor, Tensor | None]: ...
 def eval_cell(C: Tensor, xi: Tensor, jac: bool = True) -> tuple[Tensor, Tensor | None]:
     """Position ``(m, 3)`` and ∂x/∂ξ ``(m, 3, 3)`` of tricubic blocks ``C`` ``(m, 4, 4, 4, 3)`` at ``xi``."""
     K = 2 if jac else 1

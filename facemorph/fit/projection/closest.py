@@ -227,7 +227,8 @@ class SurfaceTracker:
             touch = torch.nonzero(edge_touch(uv, 10 * self.tol).any(1)).reshape(-1)
             if touch.numel():  # minima on an edge continue on the faces beyond it (seeded by a tessellation)
                 S = int(fs.Q.shape[0] // F)
-                fs = fs._replace(**dict(zip(("grid_uv", "grid", "reach"), face_grid(fs.Q, S, F, self.resolution))))
+                grid_uv, grid, reach = face_grid(fs.Q, S, F, self.resolution)
+                fs = fs._replace(grid_uv=grid_uv, grid=grid, reach=reach)
                 edge_walk(fs, self.p, self.sub, self.row, uv, d2, touch, 50, self.tol)
             self.fs, self.uv = fs, uv
 

@@ -3,7 +3,8 @@ could hold a closer point, minima on an edge continued onto the neighbouring fac
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -41,10 +42,12 @@ def _nearest(verts: Tensor, p: Tensor, sub: Tensor, k: int, seed: str) -> tuple[
     k = min(k, V)
     out = torch.empty(len(p), k, dtype=torch.long, device=p.device)
     dist = torch.empty(len(p), k, dtype=p.dtype, device=p.device)
-    cKDTree = None
+    kdtree: Callable[[np.ndarray], Any] | None = None  # scipy's cKDTree, where the seed search uses it
     if seed == "kdtree" or (seed == "auto" and p.device.type == "cpu"):
         try:
             from scipy.spatial import cKDTree
+
+            kdtree = cKDTree
         except ImportError:  # pragma: no cover - scipy is a dependency; fall back to brute force
             if seed == "kdtree":
                 raise
@@ -52,8 +55,8 @@ def _nearest(verts: Tensor, p: Tensor, sub: Tensor, k: int, seed: str) -> tuple[
         sel = torch.nonzero(sub == s).reshape(-1) if S > 1 else torch.arange(len(p), device=p.device)
         if len(sel) == 0:
             continue
-        if cKDTree is not None:
-            tree = cKDTree(verts[s].detach().cpu().double().numpy())
+        if kdtree is not None:
+            tree = kdtree(verts[s].detach().cpu().double().numpy())
             dd, ii = tree.query(p[sel].detach().cpu().double().numpy(), k=k)
             out[sel] = torch.as_tensor(np.asarray(ii, dtype=np.int64).reshape(len(sel), k), device=p.device)
             dist[sel] = torch.as_tensor(np.asarray(dd).reshape(len(sel), k), dtype=p.dtype, device=p.device)
@@ -127,9 +130,10 @@ def edge_touch(uv: Tensor, eps: float) -> Tensor:
 class FaceSet(NamedTuple):
     faces: np.ndarray  # (F, 2)
     Q: Tensor  # (S*F, 12, 4) face blocks (see face_blocks)
-    grid: Tensor  # (S, F*R, 3)
-    grid_uv: Tensor  # (R, 2)
-    reach: Tensor  # (S*F,) every point of a face is within this distance of one of its grid vertices
+    # The seed tessellation (see face_grid); None when prepared with grid=False:
+    grid: Tensor | None  # (S, F*R, 3)
+    grid_uv: Tensor | None  # (R, 2)
+    reach: Tensor | None  # (S*F,) every point of a face is within this distance of one of its grid vertices
     topo: _FaceTopology
 
 
@@ -181,8 +185,10 @@ def project_flat(fs: FaceSet, p: Tensor, sub: Tensor, n_seeds: int, seed: str, m
     ``start``: optional first guesses ``(row (M,), uv (M, 2))`` (row −1: none) for the first Newton solve,
     instead of the nearest tessellation vertex; the search for closer faces is the same either way.
     """
+    grid_uv, grid, reach = fs.grid_uv, fs.grid, fs.reach
+    assert grid_uv is not None and grid is not None and reach is not None, "a FaceSet prepared with grid=False"
     F = len(fs.faces)
-    R = len(fs.grid_uv)
+    R = len(grid_uv)
     M = len(p)
     dev = p.device
     # 1. Seeds: Newton from the nearest tessellation vertex. Then every other face among the k nearest
@@ -190,10 +196,10 @@ def project_flat(fs: FaceSet, p: Tensor, sub: Tensor, n_seeds: int, seed: str, m
     #    current distance) is solved from its own nearest vertex. A point is settled when even the k-th
     #    vertex minus the largest reach is farther than its distance (no face outside the list can win);
     #    unsettled points query 4x more vertices, up to max_seeds.
-    V = fs.grid.shape[1]
+    V = grid.shape[1]
     k = min(max(1, n_seeds), V)
-    nn, dv = _nearest(fs.grid, p, sub, k, seed)
-    row, uv = nn[:, 0] // R, fs.grid_uv[nn[:, 0] % R]
+    nn, dv = _nearest(grid, p, sub, k, seed)
+    row, uv = nn[:, 0] // R, grid_uv[nn[:, 0] % R]
     if start is not None:
         have = start[0] >= 0
         row = torch.where(have, start[0], row)
@@ -201,7 +207,7 @@ def project_flat(fs: FaceSet, p: Tensor, sub: Tensor, n_seeds: int, seed: str, m
     uv, d2 = face_newton(fs.Q[sub * F + row], p, uv, max_iter, tol)
     scale = p.abs().max() if M else p.new_tensor(1.0)
     tiny = (100 * torch.finfo(p.dtype).eps * (1 + scale)) ** 2
-    reach_max = fs.reach.reshape(-1, F).amax(-1)  # (S,)
+    reach_max = reach.reshape(-1, F).amax(-1)  # (S,)
     act = torch.arange(M, device=dev)
     while act.numel():
         rk = nn // R
@@ -212,12 +218,12 @@ def project_flat(fs: FaceSet, p: Tensor, sub: Tensor, n_seeds: int, seed: str, m
         lead[:, 1:] = srt[:, 1:] != srt[:, :-1]
         first = torch.zeros_like(lead).scatter_(1, order, lead)
         d_act = d2[act].sqrt()
-        cand = first & (rk != row[act, None]) & (dv - fs.reach[sub[act, None] * F + rk] < d_act[:, None])
+        cand = first & (rk != row[act, None]) & (dv - reach[sub[act, None] * F + rk] < d_act[:, None])
         pi, kj = torch.nonzero(cand, as_tuple=True)
         if pi.numel():
             pt, prow = act[pi], rk[pi, kj]
             qi = sub[pt] * F + prow
-            uvc, d2c = face_newton(fs.Q[qi], p[pt], fs.grid_uv[nn[pi, kj] % R], max_iter, tol)
+            uvc, d2c = face_newton(fs.Q[qi], p[pt], grid_uv[nn[pi, kj] % R], max_iter, tol)
             Dm = torch.full(rk.shape, float("inf"), dtype=p.dtype, device=dev)
             Dm[pi, kj] = d2c
             Um = torch.zeros(*rk.shape, 2, dtype=p.dtype, device=dev)
@@ -233,7 +239,7 @@ def project_flat(fs: FaceSet, p: Tensor, sub: Tensor, n_seeds: int, seed: str, m
         if k >= min(V, max_seeds) or act.numel() == 0:
             break
         k = min(4 * k, V, max_seeds)
-        nn, dv = _nearest(fs.grid, p[act], sub[act], k, seed)
+        nn, dv = _nearest(grid, p[act], sub[act], k, seed)
     # 2. Edges (points still unsettled after max_seeds): a minimum on a face edge may continue on a
     #    neighbouring face.
     edge_walk(fs, p, sub, row, uv, d2, act, max_iter, tol, max_rounds)
@@ -246,8 +252,10 @@ def edge_walk(fs: FaceSet, p: Tensor, sub: Tensor, row: Tensor, uv: Tensor, d2: 
     ``d2``) for the points ``todo``: every group face that shares a corner node of the touched edge(s)
     (across the edge, or diagonally at a corner) is solved from its own nearest tessellation vertex; strict
     improvements are kept and the points that moved are tried again, ``max_rounds`` times at most."""
+    grid_uv, grid = fs.grid_uv, fs.grid
+    assert grid_uv is not None and grid is not None, "a FaceSet prepared with grid=False"
     F = len(fs.faces)
-    R = len(fs.grid_uv)
+    R = len(grid_uv)
     dev = p.device
     scale = p.abs().max() if len(p) else p.new_tensor(1.0)
     tiny = (100 * torch.finfo(p.dtype).eps * (1 + scale)) ** 2
@@ -277,12 +285,12 @@ def edge_walk(fs: FaceSet, p: Tensor, sub: Tensor, row: Tensor, uv: Tensor, d2: 
         qi = sub[pt] * F + prow
         # Seed on each candidate face: its nearest tessellation vertex (chunked gather of R vertices).
         uvs = torch.empty(len(pt), 2, dtype=p.dtype, device=dev)
-        gF = fs.grid.reshape(-1, R, 3)
+        gF = grid.reshape(-1, R, 3)
         step = max(1, (1 << 21) // R)
         for a in range(0, len(pt), step):
             sl = slice(a, a + step)
             dd = ((gF[qi[sl]] - p[pt[sl], None]) ** 2).sum(-1)
-            uvs[sl] = fs.grid_uv[dd.argmin(1)]
+            uvs[sl] = grid_uv[dd.argmin(1)]
         uvc, d2c = face_newton(fs.Q[qi], p[pt], uvs, max_iter, tol)
         Dm = torch.full((m, K), float("inf"), dtype=p.dtype, device=dev)
         Dm[pi, kj] = d2c
