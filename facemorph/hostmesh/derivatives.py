@@ -21,7 +21,7 @@ __all__ = ["DERIV_MULTI", "EXP1", "EXP2", "EXP3", "IDX1", "ORDER", "PARTITIONS",
 #: The 20 ξ-derivative multi-indices of total order <= 3 in three directions, by order.
 DERIV_MULTI: tuple[tuple[int, int, int], ...] = tuple(
     m for order in range(4) for m in sorted(
-        (m for m in itertools.product(range(4), repeat=3) if sum(m) == order), reverse=True
+        ((a, b, c) for a, b, c in itertools.product(range(4), repeat=3) if a + b + c == order), reverse=True
     )
 )
 _MI = {m: i for i, m in enumerate(DERIV_MULTI)}
@@ -31,7 +31,7 @@ def _unit(*dirs: int) -> tuple[int, int, int]:
     m = [0, 0, 0]
     for d in dirs:
         m[d] += 1
-    return tuple(m)
+    return (m[0], m[1], m[2])
 
 
 # Index of the multi-index of ∂/∂ξ_a, ∂²/∂ξ_a∂ξ_b, ∂³/∂ξ_a∂ξ_b∂ξ_c in DERIV_MULTI (symmetric tables).

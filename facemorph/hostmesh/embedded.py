@@ -103,6 +103,7 @@ class Embedded:
                 continue
             rt = torch.as_tensor(r, device=u.device)
             p = p_all[rt]
+            val: Tensor | int
             if k == 0:
                 val = phi.value[..., p, :] + torch.einsum("...riI,rI->...ri", phi.first[..., p, :, :], self.residual[p])
             else:
@@ -115,6 +116,7 @@ class Embedded:
                         val = val + torch.einsum("...riIJ,rI,rJ->...ri", phi.second[..., p, :, :, :], *cs)
                     else:
                         val = val + torch.einsum("...riIJK,rI,rJ,rK->...ri", phi.third[..., p, :, :, :, :], *cs)
+            assert isinstance(val, Tensor)  # PARTITIONS[k] is never empty
             out = out.index_copy(-2, rt, val.expand(*batch, len(r), 3))
         return out
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -206,8 +207,9 @@ class HermiteMesh:
             if d.type not in ("cpu", "cuda", "meta") and not getattr(torch, d.type, None):
                 raise FacemorphError(f"mesh.to({str(dev)!r}): unknown device type")
         try:
-            target = probe.to(*[a if not isinstance(a, Tensor) else torch.empty(0, dtype=a.dtype) for a in args],
-                              **{k: v for k, v in kwargs.items() if k != "device"})
+            # the caller's arguments passed on as they came (torch's overloads decide what they mean)
+            probe_args: list[Any] = [a if not isinstance(a, Tensor) else torch.empty(0, dtype=a.dtype) for a in args]
+            target = probe.to(*probe_args, **{k: v for k, v in kwargs.items() if k != "device"})
         except (TypeError, RuntimeError) as exc:
             raise FacemorphError(f"mesh.to: {exc}") from None
         if not target.dtype.is_floating_point:

@@ -18,7 +18,7 @@ __all__ = ["FACE_NAMES", "FIRST", "InvertedReport", "Marker", "MeshGroup", "Tess
 FACE_NAMES = {1: "xi1=0", 2: "xi1=1", 3: "xi2=0", 4: "xi2=1", 5: "xi3=0", 6: "xi3=1"}
 
 #: First-derivative multi-indices per element dimension.
-FIRST = {1: [(1,)], 2: [(1, 0), (0, 1)], 3: [(1, 0, 0), (0, 1, 0), (0, 0, 1)]}
+FIRST: dict[int, list[tuple[int, ...]]] = {1: [(1,)], 2: [(1, 0), (0, 1)], 3: [(1, 0, 0), (0, 1, 0), (0, 0, 1)]}
 
 
 @dataclass

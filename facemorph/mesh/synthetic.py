@@ -125,7 +125,7 @@ def make_case(
     """
     from .builders import shell_mesh
 
-    maps = {"sag": sag_map, "cheek": cheek_map}
+    maps: dict[str, Callable[[], Map]] = {"sag": sag_map, "cheek": cheek_map}
     if name not in maps:
         raise ConfigError(f"unknown synthetic case {name!r}; expected one of {sorted(maps)}")
     mesh = shell_mesh((10, 8, 2)) if mesh is None else mesh
