@@ -10,13 +10,16 @@ import os
 import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from .errors import ConfigError, FileFormatError  # ConfigError re-exported: it lived here
 
 __all__ = ["ConfigError", "parse_overrides", "apply_overrides", "construct", "load_yaml", "MAX_YAML_NODES"]
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")  # apply_overrides' options: a dataclass instance
 
 
 # ------------------------------------------------------------------------------------------------ YAML files

@@ -315,7 +315,8 @@ def convergence_figure(history: Sequence[Mapping], path: str | os.PathLike, size
         from matplotlib.figure import Figure
     except ImportError:
         return _convergence_pyvista(history, rounds, path)
-    fig = Figure(figsize=tuple(size), dpi=100)
+    width, height = size
+    fig = Figure(figsize=(width, height), dpi=100)
     FigureCanvasAgg(fig)
     ax = fig.subplots(2, 2)
     r0 = np.concatenate([[0], rounds])
