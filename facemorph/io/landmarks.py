@@ -184,7 +184,7 @@ def _parse_pp(p: Path, text: str) -> dict:
             log.info("%s: landmark %r is inactive; skipped", p, el.get("name"))
             continue
         try:
-            xyz = [float(el.get(k)) for k in ("x", "y", "z")]
+            xyz = [float(el.get(k, "")) for k in ("x", "y", "z")]  # a missing one: ValueError
         except (TypeError, ValueError):
             raise FileFormatError(p, None, f"point {i} ({el.get('name')!r}) lacks a numeric x, y or z") from None
         _add(out, el.get("name", f"lm{i:02d}"), xyz, p, None)

@@ -106,8 +106,8 @@ def surface_arrays(mesh: HermiteMesh, group: str | None = None, resolution: int 
         tess = mesh.tessellate(resolution=r, faces=faces)
         tris = tess.triangles.copy()
         if mesh.dim == 3 and len(faces):
-            el, xi = mesh.face_points(faces, torch.full((1, 2), 0.5, dtype=mesh.dtype))
-            left = _numpy(mesh.jacobian(el, xi)) < 0
+            centre_el, centre_xi = mesh.face_points(faces, torch.full((1, 2), 0.5, dtype=mesh.dtype))
+            left = _numpy(mesh.jacobian(centre_el, centre_xi)) < 0
             if left.any():
                 tf = tris.reshape(len(faces), -1, 3)
                 tf[left] = tf[left][..., [0, 2, 1]]

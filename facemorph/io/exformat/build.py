@@ -98,8 +98,9 @@ def _field_maps(
         c0 = ef.components[0]
         if c0.mode != "node":
             raise FileFormatError(tmpl.file, c0.line, f"field {field!r}: only node-based element maps are supported")
-        kinds = tuple(BASIS_KIND.get(b) for b in c0.basis.split("*"))
-        if None in kinds:
+        found = [BASIS_KIND.get(b) for b in c0.basis.split("*")]
+        kinds = tuple(k for k in found if k is not None)
+        if len(kinds) < len(found):
             raise FileFormatError(tmpl.file, c0.line, f"field {field!r}: unsupported basis {c0.basis!r}")
         if basis is None:
             basis = kinds
@@ -322,7 +323,8 @@ def _mesh_groups(region: Region, elements: list[Element], mesh: HermiteMesh) -> 
         nds = [node_pos[i] for i in g.nodes.get("nodes", []) if i in node_pos]
         if in_file and not (els or faces or nds):
             continue
-        groups[g.name] = MeshGroup(elements=els, faces=np.array(faces, np.int64).reshape(-1, 2), nodes=nds)
+        groups[g.name] = MeshGroup(elements=np.asarray(els, np.int64), faces=np.array(faces, np.int64).reshape(-1, 2),
+                                   nodes=np.asarray(nds, np.int64))
     return groups
 
 
@@ -385,6 +387,7 @@ def _face_parents(
     if unplaced:
         by_corners = face_corner_keys(mesh)
         for fe in unplaced:
+            assert fe.nodes is not None  # unplaced faces have nodes
             key = tuple(sorted({node_pos.get(int(n), -1) for n in fe.nodes}))
             if key in by_corners:
                 out[fe.id] = by_corners[key]

@@ -4,6 +4,7 @@ regions, groups, nodes and elements; the headers are :class:`.headers.HeaderPars
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -126,17 +127,22 @@ class Parser(HeaderParser):
             if b < a:
                 raise self.cur.error(f"decreasing range {part!r} in group {self.group.name!r}", ln)
             ids.extend(range(a, b + 1))
-        region = self.region
-        if nodes:  # what the group may name, what those are called, and where the group keeps them
+        region, mesh_dim = self.region, self.mesh_dim
+        assert region is not None  # a group is only started inside a region (_group_line)
+        known: Mapping[int, object]  # what the group may name
+        if nodes:  # ... and what those are called
             known, what = region.nodesets.get(self.nodeset, {}), self.nodeset
-            lists, key = self.group.nodes, self.nodeset
         else:
-            known, what = region.meshes.get(self.mesh_dim, {}), f"{self.mesh_dim}-D elements"
-            lists, key = self.group.elements, self.mesh_dim
+            assert mesh_dim is not None  # checked above
+            known, what = region.meshes.get(mesh_dim, {}), f"{mesh_dim}-D elements"
         missing = [i for i in ids if i not in known]
         if missing:
             raise self.cur.error(f"group {self.group.name!r} names {what} {missing[:5]} that are not defined", ln)
-        lists.setdefault(key, []).extend(ids)
+        if nodes:  # where the group keeps them
+            self.group.nodes.setdefault(self.nodeset, []).extend(ids)
+        else:
+            assert mesh_dim is not None
+            self.group.elements.setdefault(mesh_dim, []).extend(ids)
 
     def _select_template(self, text: str, ln: int, table: dict, kind: str) -> None:
         m = re.fullmatch(r"\w+ template\s*:\s*(\S+)\s*", text)

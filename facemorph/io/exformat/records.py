@@ -6,7 +6,7 @@ A file is parsed completely into these structures (:mod:`.parse`) before any mes
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 from dataclasses import field as dc_field
 
@@ -31,8 +31,8 @@ def label_text(k: int, v: int) -> str:
     return hermite.LABEL_NAMES[k] + (f"({v})" if v > 1 else "")
 
 
-def ranges(ids: Sequence[int]) -> str:
-    """Identifiers as EX ranges: ``1..4,7,9..10``."""
+def ranges(ids: Iterable[int]) -> str:
+    """Identifiers (a list, an integer array) as EX ranges: ``1..4,7,9..10``."""
     ids = sorted({int(i) for i in ids})
     out, s = [], 0
     while s < len(ids):

@@ -135,9 +135,9 @@ def _read_pcd(p: Path):
         data = {name: arr[name] for name, _ in cols}
     else:
         raise FileFormatError(p, no, f"unsupported PCD DATA {kind!r}")
-    for c in ("x", "y", "z"):
-        if c not in data:
-            raise FileFormatError(p, None, f"PCD has no field {c!r}")
+    for axis in ("x", "y", "z"):
+        if axis not in data:
+            raise FileFormatError(p, None, f"PCD has no field {axis!r}")
     pts = np.stack([data["x"], data["y"], data["z"]], axis=1).astype(np.float64)
     normals = (
         np.stack([data[k] for k in ("normal_x", "normal_y", "normal_z")], axis=1).astype(np.float64)

@@ -27,8 +27,8 @@ def _read_ply(p: Path):
         if not isinstance(el, dict) or not isinstance(el.get("length"), (int, np.integer)):
             continue
         data = el.get("data")
-        cols = list(data.values()) if isinstance(data, dict) else [data]
-        got = min((len(c) for c in cols if hasattr(c, "__len__")), default=None)
+        arrays = list(data.values()) if isinstance(data, dict) else [data]
+        got = min((len(a) for a in arrays if a is not None and hasattr(a, "__len__")), default=None)
         if got is not None and got < el["length"]:
             raise FileFormatError(p, None, f"truncated PLY: the header declares {el['length']} {name} elements, the "
                                            f"file holds {got}")
@@ -50,10 +50,10 @@ def _read_ply(p: Path):
     colors = None
     for cn in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")):
         if set(cn) <= names:
-            c = np.stack([cols[k] for k in cn], axis=1).astype(np.float64)
+            rgb = np.stack([cols[k] for k in cn], axis=1).astype(np.float64)
             if np.issubdtype(cols[cn[0]].dtype, np.integer):
-                c = c / 255.0
-            colors = c
+                rgb = rgb / 255.0
+            colors = rgb
             break
     faces = kw.get("faces")
     if faces is not None and len(faces):

@@ -129,7 +129,7 @@ class Scan:
 
     def __repr__(self) -> str:
         parts = [f"{self.n_points} points"]
-        if self.is_mesh:
+        if self.faces is not None and self.is_mesh:
             parts.append(f"{len(self.faces)} triangles")
         if self.normals is not None:
             parts.append("normals")

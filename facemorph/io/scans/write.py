@@ -75,7 +75,7 @@ def _write_ply(scan: Scan, tmp: str, binary: bool) -> None:
     head = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0", "comment facemorph scan (mm)",
             f"element vertex {scan.n_points}"]
     head += [f"property {ply_t[t]} {n}" for n, t in fields]
-    nf = len(scan.faces) if scan.is_mesh else 0
+    nf = len(scan.faces) if scan.faces is not None else 0  # 0 unless is_mesh
     if nf:
         head += [f"element face {nf}", "property list uchar int vertex_indices"]
     head.append("end_header")
@@ -103,6 +103,7 @@ def _write_obj(scan: Scan, tmp: str) -> None:
         if scan.normals is not None:
             fh.write("".join("vn " + ln + "\n" for ln in _fmt_rows(scan.normals, "%.17g").splitlines()))
         if scan.is_mesh:
+            assert scan.faces is not None  # is_mesh: it has triangles
             f = scan.faces + 1
             if scan.normals is not None:
                 fh.write("".join(f"f {a}//{a} {b}//{b} {c}//{c}\n" for a, b, c in f.tolist()))
@@ -123,7 +124,7 @@ def _write_off(scan: Scan, tmp: str) -> None:
         cols.append(scan.normals)
     if scan.colors is not None:
         cols.append(scan.colors)
-    nf = len(scan.faces) if scan.is_mesh else 0
+    nf = len(scan.faces) if scan.faces is not None else 0  # 0 unless is_mesh
     with open(tmp, "w", encoding="utf-8", newline="\n") as fh:
         fh.write(f"{head}\n{scan.n_points} {nf} 0\n")
         fh.write(_fmt_rows(np.concatenate(cols, 1), "%.17g"))
