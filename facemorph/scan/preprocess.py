@@ -260,12 +260,14 @@ def _enabled_steps(o: PreprocessOptions, landmarks, where: str) -> list[tuple[st
 
 
 def _crop_box(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    assert o.crop_box is not None  # the step runs only when it is set (_enabled_steps)
     lo, hi = (np.asarray(v, dtype=np.float64).reshape(3) for v in o.crop_box)
-    keep = ((scan.points >= lo) & (scan.points <= hi)).all(axis=1)
+    keep = np.asarray(((scan.points >= lo) & (scan.points <= hi)).all(axis=1))
     return scan.select(keep), f"box {lo.tolist()} .. {hi.tolist()}"
 
 
 def _crop_sphere(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    assert o.crop_sphere is not None  # the step runs only when it is set (_enabled_steps)
     c, r = np.asarray(o.crop_sphere[0], dtype=np.float64).reshape(3), float(o.crop_sphere[1])
     keep = np.linalg.norm(scan.points - c, axis=1) <= r
     return scan.select(keep), f"centre {c.tolist()}, radius {r:g}"
@@ -277,12 +279,14 @@ def _crop_landmarks(scan: Scan, o: PreprocessOptions, landmarks, where: str) -> 
     lm = np.stack(list(landmarks.values())) if isinstance(landmarks, Mapping) else np.asarray(landmarks, np.float64)
     lm = lm.reshape(-1, 3)
     lm = lm[np.isfinite(lm).all(axis=1)]
+    assert o.landmark_radius is not None  # the step runs only when it is set (_enabled_steps)
     keep = region_mask(scan.points, lm, o.landmark_radius)
     return scan.select(keep), f"within {o.landmark_radius:g} mm of {len(lm)} landmarks"
 
 
 def _trim_boundary(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
-    if scan.is_mesh:
+    assert o.boundary_distance is not None  # the step runs only when it is set (_enabled_steps)
+    if scan.faces is not None and scan.is_mesh:
         d = distance_to_boundary(scan.points, scan.faces, o.boundary_distance)
         nb = len(boundary_edges(scan.faces))
         keep = ~(d <= o.boundary_distance)
@@ -292,6 +296,7 @@ def _trim_boundary(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
 
 
 def _voxel_down(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    assert o.voxel_size is not None  # the step runs only when it is set (_enabled_steps)
     pc = scan.to_open3d()
     down = pc.voxel_down_sample(float(o.voxel_size))
     new = Scan(
@@ -310,12 +315,14 @@ def _voxel_down(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
 
 
 def _statistical_outliers(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    assert o.statistical_neighbors is not None  # the step runs only when it is set (_enabled_steps)
     _, idx = scan.to_open3d().remove_statistical_outlier(int(o.statistical_neighbors), float(o.statistical_std_ratio))
     detail = f"k {o.statistical_neighbors}, std ratio {o.statistical_std_ratio:g}"
     return scan.select(np.asarray(idx, dtype=np.int64)), detail
 
 
 def _radius_outliers(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
+    assert o.radius_min_points is not None  # the step runs only when it is set (_enabled_steps)
     _, idx = scan.to_open3d().remove_radius_outlier(int(o.radius_min_points), float(o.radius_radius))
     detail = f"at least {o.radius_min_points} neighbours within {o.radius_radius:g} mm"
     return scan.select(np.asarray(idx, dtype=np.int64)), detail
@@ -340,7 +347,7 @@ def _cloud_boundary_keep(scan: Scan, o: PreprocessOptions) -> tuple[np.ndarray, 
 def _normals(scan: Scan, o: PreprocessOptions) -> tuple[Scan, str]:
     if scan.normals is not None and not o.recompute_normals:
         n, how = scan.normals, "kept the scan's normals"
-    elif scan.is_mesh:
+    elif scan.faces is not None and scan.is_mesh:
         n, how = vertex_normals(scan.points, scan.faces), "area-weighted vertex normals from the triangles"
         bad = np.linalg.norm(n, axis=1) == 0
         if bad.any():  # vertices used by no triangle: fall back to PCA there

@@ -37,7 +37,7 @@ def model_surface(model, group: str | None = None, resolution: int = 6) -> tuple
     if isinstance(model, Scan):
         if model.normals is not None:
             return model.points, model.normals
-        if model.is_mesh:
+        if model.faces is not None and model.is_mesh:
             return model.points, vertex_normals(model.points, model.faces)
         raise FacemorphError(f"{model.path or 'model'}: ICP needs model normals; estimate them (facemorph.scan.preprocess)")
     if type(model).__module__.startswith("trimesh") and hasattr(model, "faces"):
