@@ -48,7 +48,7 @@ def _shrink_to_valid(valid: np.ndarray, box: list[int], min_size: tuple[int, int
         bad = {"i0": 1 - sub[0].mean(), "i1": 1 - sub[-1].mean(), "j0": 1 - sub[:, 0].mean(), "j1": 1 - sub[:, -1].mean()}
         if max(bad.values()) <= holes and 1 - sub.mean() <= holes:
             return [i0, i1, j0, j1]
-        side = max(bad, key=bad.get)
+        side = max(bad, key=lambda k: bad[k])
         if side == "i0":
             i0 += 1
         elif side == "i1":
@@ -207,7 +207,7 @@ def _midline_profile(cov: _Coverage, frame: np.ndarray, lm_ang: dict[str, tuple[
             f"no forward-facing region on the face's midline (azimuth {mid_t / DEG:.1f}°): no ray there finds skin "
             f"facing it; does the surface face the forward direction {np.round(frame[0], 3).tolist()}?"
         )
-    given = {k: lm_ang[k][1] for k in ("nasion", "pronasale", "menton") if k in lm_ang}
+    given: dict[str, float] = {k: lm_ang[k][1] for k in ("nasion", "pronasale", "menton") if k in lm_ang}
     if len(given) >= 2 and not _ordered({"menton": -math.inf, "pronasale": 0.0, "nasion": math.inf, **given} if len(given) < 3 else given):
         g = ", ".join(f"{k} {v / DEG:.1f}°" for k, v in given.items())
         raise TemplateError(f"landmarks out of order on the face's midline (elevations {g}; expected menton < pronasale < nasion)")

@@ -62,8 +62,8 @@ def fit_field(n1: int, n2: int, s1: np.ndarray, s2: np.ndarray, r: np.ndarray, s
     """Least-squares Hermite field ``((n1+1)(n2+1), 4)`` through samples r(s1, s2), with a thin-plate penalty
     ``smoothing`` × ∫ (ρ,₁₁² + 2ρ,₁₂² + ρ,₂₂²) dξ per element (it fills gaps in the data and nothing else)."""
     A = field_design(n1, n2, s1, s2)
-    g, w = hermite.gauss_legendre(4, torch.float64)
-    g, w = g.numpy(), w.numpy()
+    g_t, w_t = hermite.gauss_legendre(4, torch.float64)
+    g, w = g_t.numpy(), w_t.numpy()
     # Gauss points of every element (ξ-units): second derivatives per element ξ.
     gi, gj = np.meshgrid(np.arange(n1), np.arange(n2), indexing="ij")
     ga, gb = np.meshgrid(g, g, indexing="ij")
@@ -207,7 +207,7 @@ class FaceChart:
         N, P, S = kp["nasion"], kp["pronasale"], kp["stomion"]
         # Forehead: a smooth step 4 mm above the nasion, 8 mm wide.
         w_fh = torch.sigmoid(((elev - N[1]) * R - 4.0 * k) / (8.0 * k))
-        cheek = 0.0
+        cheek: Tensor | float = 0.0
         for side in (1.0, -1.0):
             c = (S[0] + side * 35.0 * k / (R * math.cos(S[1])), S[1] + 12.0 * k / R)
             x, y = mm(c, theta, elev)
@@ -264,7 +264,7 @@ class FaceChart:
             np.asarray(d["frame"], dtype=np.float64),
             tuple(d["azimuth"]),
             tuple(d["elevation"]),
-            tuple(int(n) for n in d["grid"]),
+            (int(d["grid"][0]), int(d["grid"][1])),
             np.asarray(d["radius"], dtype=np.float64).reshape(-1, 4),
             float(d["thickness"]),
             {k: (float(v[0]), float(v[1])) for k, v in d["keypoints"].items()},

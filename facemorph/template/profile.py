@@ -45,8 +45,8 @@ def profile_keypoints(chart_theta: float, th_grid: np.ndarray, e_grid: np.ndarra
     if "pronasale" in out and "nasion" not in out:
         sel = valid & (e > out["pronasale"]) & (e < out["pronasale"] + 30 * DEG)
         if sel.any():
-            j = np.nonzero(sel)[0]
-            out["nasion"] = float(e[j[np.argmin(prof[j])]])
+            js = np.nonzero(sel)[0]
+            out["nasion"] = float(e[js[np.argmin(prof[js])]])
     if "menton" not in out and "pronasale" in out:
         # Menton: going down from the nose, where the skin turns to face more down than forward.
         j = int(np.argmin(np.abs(e - out["pronasale"])))
