@@ -7,6 +7,7 @@ import io
 import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +32,7 @@ RECIPES: tuple[tuple[str, tuple[str, ...]], ...] = (
 )
 
 #: The ranges parameters are drawn from (uniformly; ``side`` is ±1).
-PARAMETER_RANGES = {
+PARAMETER_RANGES: dict[str, dict[str, Any]] = {  # (lo, hi) ranges drawn from, or fixed values
     "sag": {"amplitude": (3.0, 6.0), "width": (50.0, 70.0), "w0": -40.0, "t": 15.0},
     "bulge": {"amplitude": (5.0, 10.0), "u_c": (35.0, 45.0), "v_c": (-35.0, -20.0), "sigma": (18.0, 25.0)},
     "stretch": {"a": (1.04, 1.10), "b": (0.93, 0.98)},
@@ -210,14 +211,13 @@ def _write_subject(out: Path, p: Mapping, src, frame: Mapping, max_points: int |
     names = list(src.landmarks)
     L = deform(np.stack([src.landmarks[k] for k in names]), frame, p["deformations"])
     normals = vertex_normals(V, src.faces)
-    scan_kw = {"normals": normals, "colors": None if src.colors is None else np.array(src.colors)}
     if max_points is not None and len(V) > int(max_points):
         rng = np.random.default_rng(p["subsample_seed"])
         keep = np.sort(rng.choice(len(V), int(max_points), replace=False))
         scan = Scan(V[keep], normals=normals[keep], colors=None if src.colors is None else src.colors[keep])
         kind = "points"
     else:
-        scan = Scan(V, faces=src.faces, **scan_kw)
+        scan = Scan(V, faces=src.faces, normals=normals, colors=None if src.colors is None else np.array(src.colors))
         kind = "mesh"
     scan_path, lm_path = out / f"{p['id']}.ply", out / f"{p['id']}.csv"
     write_scan(scan, scan_path, binary=True)
@@ -234,7 +234,7 @@ def _write_subject(out: Path, p: Mapping, src, frame: Mapping, max_points: int |
         "volume_ratio": det,
         "scan_kind": kind,
         "points": int(scan.n_points),
-        "faces": len(scan.faces) if scan.is_mesh else 0,
+        "faces": len(scan.faces) if scan.faces is not None else 0,  # 0 unless is_mesh
         "subsample_seed": p["subsample_seed"] if kind == "points" else None,
         "landmark_count": len(names),
         "shared_landmarks": [k for k in names if k in FACE_MODEL_NAMES],

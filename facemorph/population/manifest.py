@@ -33,8 +33,8 @@ def read_manifest(path) -> list[ManifestEntry]:
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(2, "no such file", str(p))
-    rows = list(csv.reader(p.read_text(encoding="utf-8").splitlines()))
-    rows = [(i + 1, r) for i, r in enumerate(rows) if r and not r[0].lstrip().startswith("#")]
+    rows = [(i + 1, r) for i, r in enumerate(csv.reader(p.read_text(encoding="utf-8").splitlines()))
+            if r and not r[0].lstrip().startswith("#")]
     if not rows:
         raise FileFormatError(p, None, "the manifest is empty")
     header = [h.strip().lower() for h in rows[0][1]]
@@ -44,8 +44,8 @@ def read_manifest(path) -> list[ManifestEntry]:
     ci, cs = header.index("id"), header.index("scan")
     cl = header.index("landmarks") if "landmarks" in header else None
     out, seen = [], set()
-    for line, r in rows[1:]:
-        r = [c.strip() for c in r] + [""] * (len(header) - len(r))
+    for line, raw in rows[1:]:
+        r = [c.strip() for c in raw] + [""] * (len(header) - len(raw))
         sid, scan = r[ci], r[cs]
         if not sid:
             raise FileFormatError(p, line, "a row without an id")

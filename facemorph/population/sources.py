@@ -58,10 +58,12 @@ def source_geometry(name: str) -> _Source:
 
     if name == "james":
         scan, lms = data.james()
+        assert scan.faces is not None, "james.obj is a triangle mesh"
         src = _Source(scan.points, scan.faces, scan.colors, _landmark_names(lms),
                       f"menpo3d {data.MENPO3D_VERSION} james.obj (textured face scan, mm) + james.ljson (68 iBUG)")
     elif name == "mean_face":
         scan, lms = data.mean_face(units="um")
+        assert scan.faces is not None, "the mean face's template.ply is a triangle mesh"
         src = _Source(scan.points, scan.faces, scan.colors, _landmark_names(lms),
                       f"menpo3d {data.MENPO3D_VERSION} template.ply (dense mean face, um -> mm) + template.ljson "
                       "(68 iBUG)")
