@@ -63,9 +63,10 @@ def cheek_map(amplitude: float = 10.0, center: tuple[float, float] = (35.0, -15.
 
 
 def sample_surface(
-    mesh: HermiteMesh, group: str, n: int, phi: Map | None = None, resolution: int = 16, generator=None
+    mesh: HermiteMesh, group: str | None, n: int, phi: Map | None = None, resolution: int = 16, generator=None
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Area-uniform samples on a face group (after ``phi`` if given): points ``(n, 3)``, elements, ξ.
+    """Area-uniform samples on a face group (None: the external faces, as :meth:`HermiteMesh.tessellate`; after
+    ``phi`` if given): points ``(n, 3)``, elements, ξ.
 
     Samples the triangles of a fine tessellation by (deformed) area, then barycentric coordinates; returns the
     material coordinates too so that truths can be evaluated at them.
