@@ -39,16 +39,18 @@ def choose_run_dir(cfg: RunConfig, run_dir, resume: bool) -> Path:
     missing, empty, or (``output.overwrite``) facemorph's own (:mod:`facemorph.run.rundir`)."""
     from .rundir import check_dir, check_resumable
 
+    name = str(cfg.name)  # load_config names every run; a RunConfig built without one gives "None", as it always has
     if run_dir is not None:
         d = Path(run_dir)
     elif cfg.output.dir:
         d = Path(cfg.output.dir)
     elif resume:
-        d = _latest_run(cfg.name)
-        if d is None:
+        latest = _latest_run(name)
+        if latest is None:
             raise ConfigError(f"--resume: no earlier run of {cfg.name!r} under {_RUNS_ROOT}/; give --run-dir")
+        d = latest
     else:
-        return _timestamped(cfg.name)
+        return _timestamped(name)
     if resume:
         check_resumable(d)
     else:

@@ -257,15 +257,15 @@ def run_many(
         for members in groups.values():
             cb = None if callback is None else (lambda j, rec, members=members: callback(members[j], rec))
             errors = fit_rounds([runs[i] for i in members], cb)
-            for j, exc in errors.items():
+            for j, err in errors.items():
                 i = members[j]
                 runlog = RunLog()
                 try:
                     runlog.open(runs[i].d / "run.log")
-                    _failed(runs[i], exc)
+                    _failed(runs[i], err)
                 finally:
                     runlog.close()
-                results[i] = exc
+                results[i] = err
         for i, r in runs.items():
             if results[i] is not None:
                 continue

@@ -82,6 +82,7 @@ def _synthetic(cfg: RunConfig, host: HermiteMesh):
     from ..mesh.synthetic import make_case
 
     s = cfg.scan.synthetic
+    assert s is not None  # called for a synthetic scan only (prepare)
     group = cfg.fit.group
     for g in (group, "deep"):
         if g not in host.groups:
@@ -142,6 +143,7 @@ def _real_scan(cfg: RunConfig, model: Model):
         scan, lms = loaders[s.dataset]()
         desc = f"dataset {s.dataset}"
     else:
+        assert s.path is not None  # the config names exactly one of path, dataset, synthetic (_validate)
         scan, lms = read_scan(s.path, units=s.units), None
         desc = f"scan {s.path}"
     if s.landmarks:

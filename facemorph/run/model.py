@@ -114,10 +114,13 @@ def _build_model(cfg: RunConfig) -> Model:
             fm = tpl.fsaverage_face_model(landmarks=given)
         else:
             fm = tpl.FaceModel.read(m.folder)
-        return Model(fm.host, dict(fm.muscles), _face_model_landmarks(fm), m.builtin or m.folder,
+        source = m.builtin or m.folder
+        assert source is not None  # this branch has one of them
+        return Model(fm.host, dict(fm.muscles), _face_model_landmarks(fm), source,
                       getattr(tpl, "canonical_landmarks", None))
+    assert m.host is not None  # the config names exactly one of builtin, host, folder (_validate)
     host = _read_checked(m.host, m.field, "model.host")
-    muscles: dict[str, HermiteMesh] = {}
+    muscles = {}  # dict[str, HermiteMesh], as shell_face_model's above
     for p in m.muscles:
         path = Path(p)
         files = sorted(path.glob("*.exf")) if path.is_dir() else [path]

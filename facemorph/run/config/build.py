@@ -75,7 +75,8 @@ def _build(cls: type, data: Any, prefix: str, sources: Mapping[str, str]):
         raise ConfigError(f"{where}: {prefix or 'the config'} must be a mapping of keys, got {data!r}")
     hints = typing.get_type_hints(cls)
     own = [f.name for f in dataclasses.fields(cls) if f.init and f.name not in _INTERNAL]
-    flat_attr, flat_cls = _FLAT.get(cls, (None, None))
+    flat = _FLAT.get(cls)  # (the attribute holding the flat dataclass, its class), or None
+    flat_attr, flat_cls = (None, None) if flat is None else flat
     flat_names = [f.name for f in dataclasses.fields(flat_cls)] if flat_cls else []
     kwargs: dict[str, Any] = {}
     flat_kwargs: dict[str, Any] = {}
@@ -116,8 +117,8 @@ def _build(cls: type, data: Any, prefix: str, sources: Mapping[str, str]):
             return f"{where}: {prefix or 'config'}: "
         return f"{_where(sources, f'{prefix}.{key}' if prefix else key)}: " + (f"{prefix}." if prefix else "")
 
-    if flat_cls is not None:
-        kwargs[flat_attr] = construct(flat_cls, flat_kwargs, at)
+    if flat is not None:
+        kwargs[flat[0]] = construct(flat[1], flat_kwargs, at)
     return construct(cls, kwargs, at)
 
 

@@ -115,7 +115,7 @@ def _read_yaml(path: Path) -> dict:
     data = load_yaml(path, "config")
     if data is None:
         return {}
-    if not isinstance(data, Mapping):
+    if not isinstance(data, dict):  # load_yaml's mappings are dicts (_Lined)
         raise FileFormatError(path, None, f"a config must be a mapping of keys at the top level, got {type(data).__name__}")
     return data
 
@@ -128,7 +128,7 @@ def _load_layers(path: Path, stack: tuple[Path, ...], sources: dict[str, str]) -
     return merge_includes(_read_yaml(path), path.parent, str(path), sources, stack=stack + (path,))
 
 
-def merge_includes(data: Mapping, base: Path | None, source: str, sources: dict[str, str], *,
+def merge_includes(data: dict, base: Path | None, source: str, sources: dict[str, str], *,
                    where: str | None = None, key: str = "include", stack: tuple[Path, ...] = ()) -> dict:
     """One layer of a run config (a file's content, or an inline mapping such as a batch's ``run:``) merged
     over the files its ``include`` names (each read with its own includes; this layer's keys win), its input

@@ -189,7 +189,8 @@ _SECTIONS: dict[str, type] = {
     "transfer": TransferConfig,
     "output": OutputConfig,
 }
-_FLAT = {RegistrationConfig: ("options", RegistrationOptions)}  # sections with a dataclass laid flat in YAML
+# sections with a dataclass laid flat in YAML: section class -> (its attribute holding it, that dataclass)
+_FLAT: dict[type, tuple[str, type]] = {RegistrationConfig: ("options", RegistrationOptions)}
 _INTERNAL = ("source", "sources")
 
 
@@ -231,9 +232,9 @@ def _all_keys(cls: type = RunConfig, prefix: str = "") -> list[str]:
 
 def _dataclass_of(tp: Any) -> type | None:
     """The dataclass in ``tp`` (``X`` or ``X | None``), or None."""
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return tp
     for a in typing.get_args(tp):
-        if dataclasses.is_dataclass(a):
+        if isinstance(a, type) and dataclasses.is_dataclass(a):
             return a
     return None
