@@ -6,6 +6,7 @@ import logging
 import os
 import secrets
 from collections.abc import Iterable
+from typing import Any
 
 from ..config import ConfigError
 from ..errors import MissingDependencyError
@@ -16,10 +17,19 @@ _THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 class Executor:
-    """What the batch needs of an executor besides submit/stop/close: futures' state and results."""
+    """What the batch needs of an executor: submit/stop/close (each kind's own), futures' state and results."""
 
     slots: int
     describe: str
+
+    def submit(self, task: dict) -> Any:  # a future of run_group(task)
+        raise NotImplementedError
+
+    def stop(self, futures: Iterable) -> None:  # cancel ``futures`` and close
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
 
     @staticmethod
     def done(fut) -> bool:
@@ -88,7 +98,8 @@ class DaskExecutor(Executor):
             raise MissingDependencyError("executor: dask needs the optional dependency 'distributed': "
                                          "pip install 'facemorph[cluster]'") from None
         self.distributed = distributed
-        self.cluster = None
+        self.cluster: distributed.LocalCluster | None = None
+        self.client: distributed.Client | None = None  # set below; None once closed
         env = {k: str(threads) for k in _THREAD_ENV}
         try:
             if scheduler is None:
@@ -107,12 +118,13 @@ class DaskExecutor(Executor):
 
     def submit(self, task: dict):
         ids = "-".join(s["id"] for s in task["subjects"])[:80]
+        assert self.client is not None, "the executor is closed"
         return self.client.submit(run_group, task, key=f"facemorph-batch-{ids}-{secrets.token_hex(4)}", pure=False)
 
     def stop(self, futures: Iterable) -> None:
         futures = list(futures)
         try:
-            if futures:
+            if futures and self.client is not None:
                 self.client.cancel(futures, force=True)
         except Exception:  # noqa: BLE001, S110 - best effort while stopping
             pass

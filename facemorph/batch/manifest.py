@@ -252,6 +252,7 @@ def _yaml_subject(p: Path, i: int, item: Any, keys: RunKeys | None, errors: list
                 errors.append(f"{p}:{olines.get(k.split('.')[0], lines.get('overrides', line))}: {why}")
     if len(errors) > n:
         return None
+    assert isinstance(scan, str)  # checked above: an error was recorded otherwise
     return Subject(item["id"], expand_path(scan, p.parent), expand_path(lm, p.parent) if lm else None,
                    _resolve_override_paths(flat_ov, p.parent), dict(meta), where)
 

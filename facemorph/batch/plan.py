@@ -270,8 +270,9 @@ def _decide(item: Item, prev: Mapping | None, prev_run: Mapping | None, run_fp: 
         why = one_line(f"{err.get('type', 'error')}: {err.get('message', '')}", 160)
         item.action, item.reason = "run", f"failed before ({why})" + (f"; inputs changed: {', '.join(changed)}" if changed else "")
         return
-    what = {"running": "interrupted (its batch stopped)", "interrupted": "interrupted", "pending": "pending"}.get(
-        status, f"status {status!r}")
+    labels: dict[Any, str] = {"running": "interrupted (its batch stopped)", "interrupted": "interrupted",
+                              "pending": "pending"}
+    what = labels.get(status, f"status {status!r}")
     r = checkpoint_round(d)
     if (r is not None and not changed and not no_resume and not (d / "DONE").exists()
             and not (d / "FAILED").exists()):
@@ -302,6 +303,8 @@ def plan_batch(config: BatchConfig | str | os.PathLike, overrides: Sequence[str]
     from ..run.config import with_overrides
 
     bc = config if isinstance(config, BatchConfig) else load_batch_config(config, overrides)
+    if bc.subjects is None or bc.output is None:  # load_batch_config requires the one and fills in the other
+        raise ConfigError(f"{bc.source or 'batch config'}: subjects and output must be set")
     no_resume = False
     run_cfg = load_run_config(bc)
     try:

@@ -21,7 +21,7 @@ from ..io.atomic import atomic_write_text, json_safe
 from ..run import LoggerTakeover
 from ..run.rundir import DirLock, foreign_files, mark, prepare_dir
 from .config import BatchConfig
-from .executors import make_executor
+from .executors import Executor, make_executor
 from .plan import STATE_VERSION, Item, Plan, plan_batch, write_state
 from .records import error_record, now, one_line
 from .summary import population, write_summary
@@ -249,7 +249,7 @@ class _Batch:
         self.ran: list[str] = []
         self.interrupted = False
         self.written = False
-        self.executor = None
+        self.executor: Executor | None = None  # started by start() when there is something to run
         self.inflight: dict[Any, list[Item]] = {}
         self.by_id = {it.subject.id: it for it in plan.items}
 
@@ -298,6 +298,7 @@ class _Batch:
         """Submit the groups of subjects as slots free up, record each as it ends; until none is left."""
         if not self.todo:
             return
+        assert self.executor is not None, "start() comes first"
         B = max(1, self.bc.batched)
         groups = deque([self.todo[i:i + B] for i in range(0, len(self.todo), B)])
         while groups or self.inflight:
@@ -332,6 +333,7 @@ class _Batch:
             "subjects": [{"id": it.subject.id, "overrides": it.overrides, "run_dir": str(it.run_dir),
                           "resume": it.action == "resume"} for it in ready],
         }
+        assert self.executor is not None, "start() comes first"
         fut = self.executor.submit(task)
         self.inflight[fut] = ready
         for it in ready:
