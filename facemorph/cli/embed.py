@@ -78,6 +78,7 @@ def _embed_surface(args, ref, dfm, sp: Path, target: Path) -> None:
     suffix = sp.suffix.lower()
     try:
         tm = trimesh.load(str(sp), force="mesh", process=False)
+        assert isinstance(tm, trimesh.Trimesh)  # force="mesh" gives one (a failure is reported as unreadable below)
         verts = torch.as_tensor(np.asarray(tm.vertices, dtype=np.float64).reshape(-1, 3))
         faces = np.asarray(tm.faces, dtype=np.int64).reshape(-1, 3)
     except Exception as exc:  # noqa: BLE001 - trimesh raises anything on a malformed file

@@ -45,7 +45,7 @@ def check_writable(path: str | os.PathLike) -> Path:
     return path
 
 
-def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
+def atomic_write(path: str | os.PathLike, write: Callable[[str], object]) -> Path:
     """Call ``write(tmp)`` on a temporary path beside ``path`` (same suffix, for writers that dispatch on it),
     then move it into place. On any error the temporary file is removed and the target left untouched; a
     failure of the file system is a :class:`WriteError` naming ``path``."""
