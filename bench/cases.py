@@ -88,6 +88,16 @@ def sphere_shell_patch(path, radius: float = SHELL["radius"], thickness: float =
     return path
 
 
+def sphere_shell_mesh(**patch):
+    """:func:`sphere_shell_patch` (its keyword arguments) read back as a mesh, through a temporary EX file."""
+    import tempfile
+
+    from facemorph.io.exformat import read_ex
+
+    with tempfile.TemporaryDirectory() as d:
+        return read_ex(sphere_shell_patch(Path(d) / "shell.exf", **patch))
+
+
 @dataclass
 class ShellCase:
     """A reference mesh, a noisy scan of its known deformation ``phi``, material points and the noise floor."""

@@ -18,7 +18,6 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -27,14 +26,12 @@ FACES = {"james": "real_scan", "afm": "real_afm", "mediapipe": "real_mediapipe"}
 
 
 def _shell(seed: int, over: dict) -> dict:
-    from cases import shell_case, sphere_shell_patch
+    from cases import shell_case, sphere_shell_mesh
 
     from facemorph.config import apply_overrides
     from facemorph.fit import FitOptions, fit_surface
-    from facemorph.io.exformat import read_ex
 
-    with tempfile.TemporaryDirectory() as d:
-        mesh = read_ex(sphere_shell_patch(os.path.join(d, "shell.exf")))
+    mesh = sphere_shell_mesh()
     case = shell_case(mesh, 3000, 0.2, seed=seed)
     opts = apply_overrides(FitOptions(), over, "fit option")
     fit_surface(mesh, case.points[:200], opts, threads=1)  # warm-up

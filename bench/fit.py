@@ -89,17 +89,13 @@ def _cheek(shape, n_points, threads, device=None):
 
 
 def _shell(seed, threads, device=None):
-    import tempfile
-
     import torch
 
-    from cases import shell_case, sphere_shell_patch
+    from cases import shell_case, sphere_shell_mesh
     from facemorph.fit import fit_surface
-    from facemorph.io.exformat import read_ex
 
     torch.set_num_threads(threads)
-    with tempfile.TemporaryDirectory() as d:
-        mesh = read_ex(sphere_shell_patch(os.path.join(d, "shell.exf")))
+    mesh = sphere_shell_mesh()
     case = shell_case(mesh, 3000, 0.2, seed=seed)
     fit_surface(mesh, case.points[:200], threads=threads, device=device)
     _sync(device)

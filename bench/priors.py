@@ -46,10 +46,9 @@ def _case(name: str, seed: int, tmp: str):
         return (c.mesh, c.points, c.attachments,
                 lambda m: float(((m.evaluate(*c.material) - truth) ** 2).sum(-1).mean().sqrt()), c.noise, "skin")
     if name == "shell":
-        from cases import shell_case, sphere_shell_patch
-        from facemorph.io.exformat import read_ex
+        from cases import shell_case, sphere_shell_mesh
 
-        mesh = read_ex(sphere_shell_patch(os.path.join(tmp, f"shell{seed}.exf")))
+        mesh = sphere_shell_mesh()
         c = shell_case(mesh, 3000, 0.2, seed=seed)
         return mesh, c.points, None, lambda m: c.material_rms(m)["material_rms"], c.noise_floor, "skin"
     import peer_scaffoldfitter as ps

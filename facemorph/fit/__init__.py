@@ -14,11 +14,11 @@ from .drivers import fit_surface, fit_surfaces
 from .hessian import GN_ORDER as GN_ORDER
 from .hessian import REFACTOR_FLOPS as REFACTOR_FLOPS
 from .landmarks import Landmarks, landmark_report
-from .options import STOP_REASONS, FitError, FitOptions, FitResult, predicted_rms_change, stop_reason
+from .options import CONVERGED_REASONS, STOP_REASONS, FitError, FitOptions, FitResult, predicted_rms_change, stop_reason
 from .problem import _prepare as _prepare
 from .problem import free_rows
 from .rounds import FEASIBILITY_MARGIN as FEASIBILITY_MARGIN
 from .rounds import FitRounds
 
-__all__ = ["STOP_REASONS", "FitError", "FitOptions", "FitResult", "FitRounds", "Landmarks", "fit_surface", "predicted_rms_change",
+__all__ = ["CONVERGED_REASONS", "STOP_REASONS", "FitError", "FitOptions", "FitResult", "FitRounds", "Landmarks", "fit_surface", "predicted_rms_change",
            "fit_surfaces", "free_rows", "landmark_report", "projection_metrics", "stop_reason"]

@@ -17,6 +17,8 @@ STOP_REASONS = {
     "max_outer": "max_outer rounds were run",
     "stopped": "the caller's on_round hook stopped it (e.g. a run's own round budget)",
 }
+#: The reasons :func:`stop_reason` gives: a fit that stopped on one of them converged.
+CONVERGED_REASONS = frozenset(STOP_REASONS) - {"max_outer", "stopped"}
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from .hessian import REFACTOR_FLOPS, _Preconditioners
 from .landmarks import _landmark_form, _landmark_tensors, _LandmarkTerm, landmark_report
 from .lbfgs import LBFGSInfo, lbfgs
 from .objective import ElementQuadratic, volume_terms
-from .options import FitError, FitOptions, FitResult, predicted_rms_change, stop_reason
+from .options import CONVERGED_REASONS, FitError, FitOptions, FitResult, predicted_rms_change, stop_reason
 from .precondition import cost
 from .problem import _prepare, _Problem
 
@@ -421,7 +421,7 @@ class FitRounds:
             "min_jacobian": h[-1]["min_jacobian"],
             "iterations": len(h),
             "rounds": len(h),
-            "converged": stop not in ("max_outer", "stopped"),
+            "converged": stop in CONVERGED_REASONS,
             "stop_reason": stop,
             "evaluations": sum(r["evaluations"] for r in h),
             "length_scale_mm": prob.length,

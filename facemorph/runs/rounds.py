@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..fit import FitError, FitOptions, fit_surfaces, predicted_rms_change, stop_reason
+from ..fit import CONVERGED_REASONS, FitError, FitOptions, fit_surfaces, predicted_rms_change, stop_reason
 from ..io.atomic import json_safe
 from ..mesh import HermiteMesh
 from .config import RunConfig
@@ -142,7 +142,7 @@ def converged_under(rec: Mapping, opts: FitOptions, stored: bool) -> bool:
     remaining decrease, the noise level, the RMS change); ``stored`` where the record lacks the values."""
     if rec.get("predicted_decrease") is None or rec.get("rms_change") is None:
         return stored
-    if stored and rec.get("stop_reason") not in (None, "decrease", "rms_change", "rms_predicted", "noise"):
+    if stored and rec.get("stop_reason") not in (None, *CONVERGED_REASONS):
         return stored
     rms_predicted = None
     if rec.get("objective") is not None and rec.get("data") is not None:
