@@ -27,6 +27,7 @@ __all__ = [
     "OutsideHostError",
     "WriteError",
     "ConfigError",
+    "ManifestError",
     "FitError",
     "LandmarkError",
     "PopulationError",
@@ -96,6 +97,26 @@ class MissingDependencyError(FacemorphError, ImportError):
 class ConfigError(FacemorphError, ValueError):
     """A bad option: an unknown key, a wrong type, a value out of range or an unknown choice, a malformed
     ``key=value`` — in a config file, on the command line, in an options dataclass or as a keyword argument."""
+
+
+class ManifestError(ConfigError, FileFormatError):
+    """A subjects manifest with problems: ``problems`` lists every one found, each as ``file:line: reason``.
+
+    Both a :class:`ConfigError` (the manifest is the batch's input) and a :class:`FileFormatError` (it is a file
+    with lines); ``line`` is the first problem's line.
+    """
+
+    def __init__(self, path, problems: Iterable[str], line: int | None = None):
+        self.path = str(path)
+        self.line = line
+        self.problems = list(problems)
+        n = len(self.problems)
+        shown = "; ".join(self.problems[:12]) + (f"; ... ({n - 12} more)" if n > 12 else "")
+        self.reason = f"{n} problem{'s' if n != 1 else ''}: {shown}"
+        Exception.__init__(self, f"manifest {self.path}: {self.reason}")
+
+    def __reduce__(self):  # picklable (across a process pool) with its fields
+        return (type(self), (self.path, self.problems, self.line))
 
 
 class FitError(FacemorphError, RuntimeError):

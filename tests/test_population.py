@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 import shutil
 import warnings
 from pathlib import Path
@@ -448,48 +449,55 @@ def test_cli_population_make(tmp_path, capsys):
         read_scan(entries[1].scan)
 
 
-# ================================================================================================ the two manifest readers
-# facemorph.population.read_manifest and facemorph.batch.read_manifest both read a subjects CSV. They agree on
-# the manifests make_subjects writes (and on the usual hand-written ones); they differ elsewhere, as pinned here,
-# so that making one the other's alias is a decision taken knowing what it changes.
+# ================================================================================================ one manifest reader
+# facemorph.population.read_manifest is the batch's reader (facemorph.batch.read_manifest) seen as
+# (id, scan, landmarks) rows. Until 2026-12-22 it was a reader of its own that differed from the batch's in the
+# 13 cases below (the answers it gave then are in git history, tests/test_population.py at ca77ccd); now both
+# give the batch's answer, the population reader's rows typed as Paths.
 _SAME_MANIFESTS = {
     "make_subjects": "id,scan,landmarks\ns01,s01.ply,s01.csv\ns02,s02.ply,s02.csv\n",
     "comment, blank line, no landmarks": "id,scan,landmarks\n# a comment\n\nb,sub/b.ply,\n",
     "no landmarks column": "id,scan\na,a.ply\n",
     "CRLF": "id,scan,landmarks\r\na,a.ply,a.csv\r\n",
     "parent folder": "id,scan\na,../x/a.ply\n",
-    "an extra column": "id,scan,notes\na,a.ply,hello\n",  # population ignores it; the batch takes it as a run key
+    "an extra column": "id,scan,notes\na,a.ply,hello\n",  # the batch takes it as a run key; population drops it
 }
 
-# case: (population's answer, the batch's answer); a list is the ids read, a string is the error's words.
-_DIFFERENT_MANIFESTS = {
-    "ids differing in case": ("id,scan\ns1,a.ply\nS1,b.ply\n", ["s1", "S1"], "duplicate id 'S1'"),
-    "an id with a slash": ("id,scan\nx/y,a.ply\n", ["x/y"], "must be letters, digits"),
-    "an id with a space": ("id,scan\na b,a.ply\n", ["a b"], "must be letters, digits"),
-    "a short row": ("id,scan,landmarks\na,a.ply\n", ["a"], "expected 3 cells"),
-    "a long row": ("id,scan\na,a.ply,extra\n", ["a"], "expected 2 cells"),
-    "upper-case header": ("ID,Scan\na,a.ply\n", ["a"], "the header needs an 'id' column"),
-    "a UTF-8 byte-order mark": ("\ufeffid,scan\na,a.ply\n", "the header must name the columns id and scan", ["a"]),
-    "a header only": ("id,scan\n", [], "no subjects"),
-    "an empty file": ("", "the manifest is empty", "no header"),
-    "a duplicate id": ("id,scan\na,a.ply\na,b.ply\n", "subject id 'a' appears twice", "duplicate id 'a' (first at"),
-    "no id column": ("name,file\n", "the header must name the columns id and scan", "the header needs an 'id' column"),
-    "a row of empty cells": ("id,scan\n,,\na,a.ply\n", "a row without an id", ["a"]),
-    "an empty scan cell": ("id,scan\na,\n", "subject 'a' has no scan", "the scan cell is empty"),
+# case: (manifest, answer); a list is the ids read, a string is words of the error (a ManifestError).
+_FORMERLY_DIFFERENT_MANIFESTS = {
+    "ids differing in case": ("id,scan\ns1,a.ply\nS1,b.ply\n", "duplicate id 'S1', first at"),
+    "an id with a slash": ("id,scan\nx/y,a.ply\n", "must be letters, digits"),
+    "an id with a space": ("id,scan\na b,a.ply\n", "must be letters, digits"),
+    "a short row": ("id,scan,landmarks\na,a.ply\n", "expected 3 cells"),
+    "a long row": ("id,scan\na,a.ply,extra\n", "expected 2 cells"),
+    "upper-case header": ("ID,Scan\na,a.ply\n", "no 'id' or 'scan' column"),
+    "a UTF-8 byte-order mark": ("\ufeffid,scan\na,a.ply\n", ["a"]),
+    "a header only": ("id,scan\n", "no subjects"),
+    "an empty file": ("", "no header"),
+    "a duplicate id": ("id,scan\na,a.ply\na,b.ply\n", "subjects.csv:3: subject id 'a' appears twice"),
+    "no id column": ("name,file\n", "the header must name the columns id and scan"),
+    "a row of empty cells": ("id,scan\n,,\na,a.ply\n", ["a"]),
+    "an empty scan cell": ("id,scan\na,\n", "the scan cell is empty"),
 }
 
 
 def _both_readers(p: Path):
     from facemorph.batch import read_manifest as batch_read_manifest
-    from facemorph.config import ConfigError
+    from facemorph.errors import ManifestError
 
-    def answer(read, error):
+    def answer(read):
         try:
             return read(p)
-        except error as exc:
+        except ManifestError as exc:
+            assert isinstance(exc, FileFormatError) and isinstance(exc, ConfigError) and exc.path == str(p)
+            assert exc.problems and all(q.startswith(str(p)) for q in exc.problems)
+            back = pickle.loads(pickle.dumps(exc))  # it crosses process pools whole
+            assert (str(back), back.problems, back.line) == (str(exc), exc.problems, exc.line)
             return str(exc)
 
-    return answer(pop.read_manifest, FileFormatError), answer(batch_read_manifest, ConfigError)
+    from facemorph.config import ConfigError
+
+    return answer(pop.read_manifest), answer(batch_read_manifest)
 
 
 @pytest.mark.parametrize("case", list(_SAME_MANIFESTS))
@@ -502,21 +510,20 @@ def test_the_two_manifest_readers_agree(case, tmp_path):
     assert all(isinstance(e.scan, Path) for e in ours) and all(isinstance(s.scan, str) for s in batch)
 
 
-@pytest.mark.parametrize("case", list(_DIFFERENT_MANIFESTS))
-def test_where_the_two_manifest_readers_differ(case, tmp_path):
-    text, want_ours, want_batch = _DIFFERENT_MANIFESTS[case]
+@pytest.mark.parametrize("case", list(_FORMERLY_DIFFERENT_MANIFESTS))
+def test_the_two_manifest_readers_agree_on_edge_cases(case, tmp_path):
+    text, want = _FORMERLY_DIFFERENT_MANIFESTS[case]
     p = tmp_path / "subjects.csv"
     p.write_text(text, encoding="utf-8")
-    for got, want in zip(_both_readers(p), (want_ours, want_batch)):
-        if isinstance(want, list):
-            assert [x.id for x in got] == want
-        else:
-            assert isinstance(got, str) and want in got
+    ours, batch = _both_readers(p)
+    if isinstance(want, list):
+        assert [x.id for x in ours] == [x.id for x in batch] == want
+    else:
+        assert ours == batch and isinstance(ours, str) and want in ours
 
 
-def test_the_two_manifest_readers_read_paths_differently(tmp_path, monkeypatch):
-    """population: relative to the file and resolved (links followed, ``~`` and ``$VAR`` kept as written);
-    the batch: ``~`` and ``$VAR`` expanded, then normalised (links kept)."""
+def test_the_two_manifest_readers_read_paths_alike(tmp_path, monkeypatch):
+    """Relative to the manifest's folder, ``~`` and ``$VAR`` expanded, then normalised (links kept)."""
     real = tmp_path.resolve() / "real"
     real.mkdir()
     (tmp_path / "link").symlink_to(real)
@@ -524,5 +531,5 @@ def test_the_two_manifest_readers_read_paths_differently(tmp_path, monkeypatch):
     p = tmp_path.resolve() / "subjects.csv"
     p.write_text("id,scan\na,link/a.ply\nb,$FM_SCANS/b.ply\n", encoding="utf-8")
     ours, batch = _both_readers(p)
-    assert [e.scan for e in ours] == [real / "a.ply", tmp_path.resolve() / "$FM_SCANS" / "b.ply"]
     assert [s.scan for s in batch] == [str(tmp_path.resolve() / "link" / "a.ply"), str(real / "b.ply")]
+    assert [e.scan for e in ours] == [Path(s.scan) for s in batch]

@@ -15,7 +15,7 @@ from typing import Any
 import yaml
 
 from ..config import ConfigError, load_yaml
-from ..errors import FileFormatError
+from ..errors import FileFormatError, ManifestError
 from ..runs.config import (
     LANDMARK_WORDS,
     expand_path,
@@ -97,7 +97,8 @@ def read_manifest(path: str | os.PathLike, run_cfg=None) -> list[Subject]:
     checks the override keys.
 
     Raises:
-        ConfigError: every problem found (each as ``file:line: reason``), FileNotFoundError.
+        ManifestError: every problem found (each as ``file:line: reason``; a ConfigError and a FileFormatError).
+        ConfigError: not a .csv or .yaml file. FileNotFoundError.
     """
     p = Path(path).absolute()
     if not p.is_file():
@@ -111,18 +112,21 @@ def read_manifest(path: str | os.PathLike, run_cfg=None) -> list[Subject]:
         subjects = _read_yaml_manifest(p, keys, errors)
     else:
         raise ConfigError(f"{p}: a manifest must be .csv or .yaml/.yml, got {suffix or 'no suffix'!r}")
-    seen: dict[str, str] = {}
+    seen: dict[str, Subject] = {}
     for s in subjects:
-        k = s.id.lower()
+        k = s.id.lower()  # ids name directories, and some file systems ignore case
         if k in seen:
-            errors.append(f"{s.where}: duplicate id {s.id!r} (first at {seen[k]})")
+            first = seen[k]
+            case = f" as {first.id!r}; ids must differ in more than case" if first.id != s.id else ""
+            errors.append(f"{s.where}: subject id {s.id!r} appears twice (duplicate id {s.id!r}, first at "
+                          f"{first.where}{case})")
         else:
-            seen[k] = s.where
+            seen[k] = s
     if not subjects and not errors:
         errors.append(f"{p}: no subjects")
     if errors:
-        shown = "; ".join(errors[:12]) + (f"; ... ({len(errors) - 12} more)" if len(errors) > 12 else "")
-        raise ConfigError(f"manifest {p}: {len(errors)} problem{'s' if len(errors) > 1 else ''}: {shown}")
+        at = re.match(re.escape(str(p)) + r":(\d+):", errors[0])
+        raise ManifestError(p, errors, int(at.group(1)) if at else None)
     return subjects
 
 
@@ -131,11 +135,11 @@ def _csv_header(header: list[str], at: str, keys: RunKeys | None, errors: list[s
     """Check a CSV manifest's header (``at``: its ``file:line``); False (with the problems in ``errors``) when
     it is unusable."""
     bad = False
-    for need in ("id", "scan"):
-        if need not in header:
-            errors.append(f"{at}: the header needs an {need!r} column (id,scan[,landmarks][,run keys...]); "
-                          f"got {','.join(header)}")
-            bad = True
+    missing = [need for need in ("id", "scan") if need not in header]
+    if missing:
+        errors.append(f"{at}: the header must name the columns id and scan (id,scan[,landmarks][,run keys...]); "
+                      f"no {' or '.join(map(repr, missing))} column in {','.join(header)}")
+        bad = True
     for i, h in enumerate(header):
         if not h:
             errors.append(f"{at}: column {i + 1} has no name")
