@@ -12,6 +12,15 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_is_valid_nbformat(path):
+    """Jupyter's own schema accepts the file as stored (a markdown cell with ``outputs`` made JupyterLab warn
+    and ``nbformat.validate`` fail, although nbclient ran it)."""
+    nb = nbformat.read(path, as_version=4)
+    nbformat.validate(nb)
+    assert nb.nbformat == 4 and nb.cells
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("FACEMORPH_NB_SMALL", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
