@@ -9,7 +9,6 @@ a noisy scan of the deformed skin that covers exactly the model's skin.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 

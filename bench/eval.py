@@ -16,9 +16,9 @@ import json
 import platform
 
 import torch
+from _common import best_time
 
 from facemorph.mesh.builders import shell_mesh
-from _common import best_time
 
 
 def main() -> None:

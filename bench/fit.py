@@ -90,8 +90,8 @@ def _cheek(shape, n_points, threads, device=None):
 
 def _shell(seed, threads, device=None):
     import torch
-
     from cases import shell_case, sphere_shell_mesh
+
     from facemorph.fit import fit_surface
 
     torch.set_num_threads(threads)

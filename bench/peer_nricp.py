@@ -327,9 +327,7 @@ def run_facemorph(prob: Problem, options: dict | None = None) -> tuple[dict, obj
     """``fit_surface`` on the problem; returns (timings + fit metrics, FitResult)."""
     import torch
 
-    from facemorph.fit import FitOptions, fit_surface
-
-    from facemorph.fit import Landmarks
+    from facemorph.fit import FitOptions, Landmarks, fit_surface
 
     options = dict(options or {})
     how = options.pop("_landmarks", "landmarks")

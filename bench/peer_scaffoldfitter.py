@@ -83,10 +83,9 @@ import json
 import math
 import os
 import platform
+import sys
 import tempfile
 import time
-
-import sys
 
 import numpy as np
 
@@ -318,9 +317,10 @@ class ShellProblem(Problem):
 
     def __init__(self, tmp: str, n_points=3000, noise=0.2, seed=0, n_material=N_MATERIAL, markers: int = 0):
         import torch
-
         from cases import shell_case, sphere_shell_patch
-        from facemorph.io.exformat import read_ex, write_datapoints as fm_write_datapoints, write_ex
+
+        from facemorph.io.exformat import read_ex, write_ex
+        from facemorph.io.exformat import write_datapoints as fm_write_datapoints
         from facemorph.mesh import Marker
         from facemorph.mesh.synthetic import sample_surface
 

@@ -22,10 +22,10 @@ import json
 import platform
 
 import torch
-
-from facemorph.mesh.builders import shell_map, shell_mesh, structured_mesh
-from facemorph.hostmesh import embed
 from _common import best_time
+
+from facemorph.hostmesh import embed
+from facemorph.mesh.builders import shell_map, shell_mesh, structured_mesh
 
 
 def main() -> None:

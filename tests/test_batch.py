@@ -8,7 +8,6 @@ of ``python -m facemorph`` for SIGTERM), with the local process pool or a Dask L
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import os
 import shutil

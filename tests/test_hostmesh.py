@@ -90,7 +90,7 @@ def material(gs, host_shape=HOST_SHAPE):
     return i[:, 0] + host_shape[0] * (i[:, 1] + host_shape[1] * i[:, 2]), xi
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make_host(deform=None):
     """Reference host (``None``) or a deformed one: ``"poly"`` (exact, φ globally smooth) or ``"gauss"``
     (Hermite mesh of gauss_bulge∘R: φ smooth inside host elements, C¹ across them). Cached: don't mutate."""
@@ -131,7 +131,7 @@ def with_version(m: HermiteMesh, grid) -> HermiteMesh:
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make_slave(shape, version=False):
     """Slave over R∘g (curved, not polynomial) with its nodes' known host material coordinates.
     Cached: don't mutate."""
@@ -191,7 +191,7 @@ def corner_fd(slave, node_el, node_xi, host_ref, host_def, h=1e-3):
     return (4 * out[0] - out[1]) / 3
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def gauss_fd(shape, version):
     """:func:`corner_fd` of the slave ``make_slave(shape, version)`` under the Gaussian bulge."""
     slave, el, xi = make_slave(shape, version)
@@ -354,7 +354,7 @@ def test_refinement_convergence_rates():
     rates = np.log2(r[:-1] / r[1:])
     print("\nslave n = 2, 4, 8; error at random interior points (mm) and rates log2(e_h / e_h/2):")
     for j, name in enumerate(["full max", "full rms", "first-order max", "first-order rms"]):
-        print(f"  {name:16s} {' '.join('%.2e' % v for v in r[:, j])}   rates {' '.join('%.2f' % v for v in rates[:, j])}")
+        print(f"  {name:16s} {' '.join(f'{v:.2e}' for v in r[:, j])}   rates {' '.join(f'{v:.2f}' for v in rates[:, j])}")
     assert rates[:, 0].min() > 3.0 and rates[:, 1].min() > 3.4  # pre-asymptotic: -> 4 (rms 3.97, max 3.6 at n = 16)
     gain = r[:, 2] / r[:, 0]  # first-order max error / full max error: grows under refinement
     assert gain[0] > 2 and np.all(np.diff(gain) > 0)

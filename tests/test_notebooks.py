@@ -1,6 +1,5 @@
 """The notebooks run, top to bottom, on small settings (FACEMORPH_NB_SMALL=1)."""
 
-import os
 from pathlib import Path
 
 import pytest

@@ -9,7 +9,6 @@ Fetches menpo3d from PyPI once (cached): marked ``network``.
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 from conftest import load_bench

@@ -8,7 +8,6 @@ machine is shared. Skipped without cmlibs-zinc, scaffoldmaker and scaffoldfitter
 
 from __future__ import annotations
 
-
 import pytest
 from conftest import load_bench
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 import warnings
 
@@ -308,7 +309,7 @@ def test_normals_outward_on_a_sphere(rng):
 
 def test_options_are_frozen_and_checked():
     o = PreprocessOptions()
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         o.voxel_size = 1.0  # type: ignore[misc]
     with pytest.raises(FacemorphError, match="orient"):
         PreprocessOptions(orient="inward")
