@@ -246,6 +246,37 @@ def test_preconditioners_solve_the_assembled_matrix(small):
     assert float((nb * rhs).sum()) > 0
 
 
+@pytest.mark.parametrize("variant", ["fixed rows", "scale factors"])
+def test_hessian_pattern_assembles_fixed_rows_and_scale_factors(small, variant):
+    """The pattern's assembly equals Mᵀ blockdiag(H_e) M restricted to the free rows, where rows are fixed
+    (some local pairs dropped) and where the DOF map carries coefficients other than 1 (scale factors, as
+    scaffoldmaker's meshes have); a batch of blocks assembles as each alone."""
+    import copy
+
+    from facemorph.fit.precondition import HessianPattern
+
+    mesh, _ = small
+    g = torch.Generator().manual_seed(3)
+    if variant == "scale factors":
+        mesh = copy.copy(mesh)
+        mesh.dof_coef = mesh.dof_coef * (0.5 + torch.rand(mesh.dof_coef.shape, generator=g, dtype=torch.float64))
+        free = torch.arange(mesh.n_params)
+    else:
+        free = torch.as_tensor([p for p in range(mesh.n_params) if p % 5 != 2])
+    pat = HessianPattern(mesh, free)
+    assert pat.scaled == (variant == "scale factors") and (pat.src is not None) == (variant == "fixed rows")
+    L = mesh.n_local
+    A = torch.randn(2, mesh.n_elements, 3 * L, 3 * L, dtype=torch.float64, generator=g)
+    blocks = A + A.transpose(-1, -2)
+    M3 = torch.kron(mesh.dof_matrix().to_dense(), torch.eye(3, dtype=torch.float64))
+    cols = (3 * free[:, None] + torch.arange(3)).reshape(-1)
+    both = pat.values(blocks)
+    for b in range(2):
+        want = (M3.T @ torch.block_diag(*blocks[b]) @ M3)[cols][:, cols]
+        torch.testing.assert_close(pat.dense(pat.values(blocks[b])), want, rtol=1e-10, atol=1e-10)
+        assert torch.equal(both[b], pat.values(blocks[b]))
+
+
 def test_stop_reasons(small):
     mesh, case = small
     r = fit_surface(mesh, case.points, FitOptions(), attachments=case.attachments)

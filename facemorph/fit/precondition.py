@@ -63,16 +63,14 @@ class HessianPattern:
         uniq, self.pair = torch.unique(key_t, return_inverse=True)
         self.rows, self.cols = uniq // max(nf, 1), uniq % max(nf, 1)
         self.K = len(uniq)
-        # Flat positions of each kept local pair's 3 × 3 entries in (E, L·3, L·3) blocks: entry (e, (l, c), (m, d)).
-        e, lm = src_t // (L * L), src_t % (L * L)
-        c3, d3 = torch.arange(3, device=dev).repeat_interleave(3), torch.arange(3, device=dev).repeat(3)
-        rows = (e * L + lm // L)[:, None] * 3 + c3
-        self.gather = (rows * (3 * L) + (lm % L)[:, None] * 3 + d3).reshape(-1)
-        # Flat destinations of the gathered entries in the (K, 3, 3) values, and their coefficients (all 1
-        # where no scale factor or general map is involved: then no multiply is needed).
-        self.pair9 = (self.pair[:, None] * 9 + torch.arange(9, device=dev)).reshape(-1)
+        self.E = E
+        # Each kept local pair (e, l, m) is one 3 × 3 block of the element blocks seen as (E·L·L, 9) rows:
+        # ``src`` picks those rows (None where every local pair is kept once, in order: no pick needed) and
+        # ``pair`` says which coupled pair each adds into. One index per 3 × 3 block, not one per entry.
+        self.src: Tensor | None = src_t
+        if len(src_t) == E * L * L and bool((src_t == torch.arange(E * L * L, device=dev)).all()):
+            self.src = None
         self.scaled = bool((self.coef != 1).any())
-        self.coef9 = self.coef.repeat_interleave(9)
         # The node graph (for the band ordering): free rows' nodes.
         self.row_node = torch.as_tensor(mesh.param_node, device=dev)[free].cpu().numpy()
         self.row_label = torch.as_tensor(mesh.param_label, device=dev)[free].cpu().numpy()
@@ -84,12 +82,14 @@ class HessianPattern:
         """``(K, 3, 3)`` pair blocks of element blocks ``(E, 3L, 3L)`` (a batch ``(B, E, 3L, 3L)`` gives
         ``(B, K, 3, 3)``)."""
         lead = blocks.shape[:-3]
-        bf = blocks.reshape(*lead, -1)
-        picked = bf.index_select(-1, self.gather)
+        L, d = self.L, len(lead)
+        rows = blocks.reshape(*lead, self.E, L, 3, L, 3).transpose(-3, -2).reshape(*lead, self.E * L * L, 9)
+        if self.src is not None:
+            rows = rows.index_select(d, self.src)
         if self.scaled:
-            picked = picked * self.coef9.to(blocks)
-        out = blocks.new_zeros(*lead, self.K * 9)
-        out.index_add_(len(lead), self.pair9, picked)
+            rows = rows * self.coef.to(blocks)[:, None]
+        out = blocks.new_zeros(*lead, self.K, 9)
+        out.index_add_(d, self.pair, rows)
         return out.reshape(*lead, self.K, 3, 3)
 
     def entries(self) -> tuple[np.ndarray, np.ndarray]:
