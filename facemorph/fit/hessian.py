@@ -86,7 +86,10 @@ class _Preconditioners:
             if prob.k_local or prob.k_global:
                 blocks += _volume_gauss_newton(prob.ref, u[b], prob.k_local, prob.k_global, prob.live,
                                                reference=prob.gn_reference, dtype=dt)
-            self.parts[b] = factor(prob.opts.preconditioner, prob.pattern, prob.pattern.values(blocks))
+            values = prob.pattern.values(blocks)
+            del blocks
+            self.parts[b] = None  # the old factor goes before the new one is built (a large mesh holds one, not two)
+            self.parts[b] = factor(prob.opts.preconditioner, prob.pattern, values)
             self.count[b] += 1
         kinds = {type(p).__name__ for p in self.parts if p is not None}
         self.kind = ",".join(sorted(kinds))

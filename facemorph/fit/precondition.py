@@ -193,8 +193,8 @@ class BandedCholesky:
                 diag = ab[b]  # the main diagonal (the last row of LAPACK's upper storage)
                 diag[diag < 1e-12] = 1.0  # rows without curvature: a unit scaled diagonal
                 diag += shift
-                try:
-                    self.factor = cholesky_banded(ab, lower=False, check_finite=False)
+                try:  # in place: a failed try's ab is rebuilt for the next shift
+                    self.factor = cholesky_banded(ab, overwrite_ab=True, lower=False, check_finite=False)
                     self.dtype, self.shift = dt, shift
                     break
                 except LinAlgError:
