@@ -95,10 +95,11 @@ class HessianPattern:
     def entries(self) -> tuple[np.ndarray, np.ndarray]:
         """Unknown indices ``(K·9,)`` (row, column) of the values' entries (pair-major, then (c, d))."""
         if self._entries is None:
-            r = self.rows.cpu().numpy()
-            c = self.cols.cpu().numpy()
-            i = (3 * r[:, None] + np.repeat(np.arange(3), 3)[None]).reshape(-1)
-            j = (3 * c[:, None] + np.tile(np.arange(3), 3)[None]).reshape(-1)
+            it = _index_dtype(self.n)  # int32 where it fits: these arrays live as long as the fit
+            r = self.rows.cpu().numpy().astype(it)
+            c = self.cols.cpu().numpy().astype(it)
+            i = (3 * r[:, None] + np.repeat(np.arange(3, dtype=it), 3)[None]).reshape(-1)
+            j = (3 * c[:, None] + np.tile(np.arange(3, dtype=it), 3)[None]).reshape(-1)
             self._entries = (i, j)
         return self._entries
 
@@ -148,9 +149,11 @@ class HessianPattern:
         order = (3 * row_pos[:, None] + np.arange(3)[None]).reshape(-1)
         i, j = self.entries()
         oi, oj = order[i], order[j]
-        up = np.nonzero(oi <= oj)[0]
-        b = int((oj[up] - oi[up]).max()) if len(up) else 0
-        flat = (b + oi[up] - oj[up]) * self.n + oj[up]
+        up = np.nonzero(oi <= oj)[0].astype(_index_dtype(len(i)))
+        oi, oj = oi[up], oj[up]
+        b = int((oj - oi).max()) if len(up) else 0
+        flat = ((b + oi - oj) * self.n + oj).astype(_index_dtype((b + 1) * self.n))
+        del oi, oj
         self._band = (order, b, up, flat)
         self._band_ij = (i[up], j[up])
         return self._band
@@ -159,6 +162,11 @@ class HessianPattern:
         """Unknown indices (original order) of the band's upper entries."""
         self.band()
         return self._band_ij
+
+
+def _index_dtype(size: int):
+    """The narrowest of int32/int64 that indexes ``size`` entries."""
+    return np.int32 if size < 2**31 - 1 else np.int64
 
 
 def _diagonal_scale(pattern: HessianPattern, values: np.ndarray) -> np.ndarray:
