@@ -196,7 +196,7 @@ def _data_blocks(prob: _Problem, proj, w: Tensor, data=None) -> Tensor:
     from .objective import gauss_newton_blocks
 
     H = gauss_newton_blocks(prob.ref, proj.elements, proj.xi, _projector_vectors(proj), w, prob.live)
-    H = H * (2 / w.sum(-1).clamp_min(1e-300))[:, None, None, None]
+    H.mul_((2 / w.sum(-1).clamp_min(1e-300))[:, None, None, None])  # in place: (B, E, 3L, 3L) is large
     lm = getattr(data, "landmarks", None)
     return H if lm is None else lm.add_hessian(prob, H)
 

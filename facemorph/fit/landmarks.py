@@ -152,7 +152,8 @@ class _LandmarkTerm:
         return (self.w * (r * r).sum(-1)).sum(-1)
 
     def add_hessian(self, prob: _Problem, H: Tensor) -> Tensor:
-        """``H`` ``(B, E, 3L, 3L)`` plus the term's Hessian (2 Σ w Bᵀ B per coordinate) in its elements."""
+        """``H`` ``(B, E, 3L, 3L)`` plus the term's Hessian (2 Σ w Bᵀ B per coordinate) in its elements, added
+        in place (``H`` is returned)."""
         from .objective import _basis
 
         B_ = self.el.shape[0]
@@ -162,9 +163,10 @@ class _LandmarkTerm:
         Gk = torch.eye(3, dtype=H.dtype, device=H.device) * (2 * self.w.reshape(-1, 1, 1).to(H))
         outer = Bs[:, :, None] * Bs[:, None, :]  # (B·K, L, L)
         blocks = (outer[:, :, None, :, None] * Gk[:, None, :, None, :]).reshape(-1, 3 * L, 3 * L)
-        flat = H.reshape(B_ * H.shape[1], 3 * L, 3 * L)
+        flat = H.view(B_ * H.shape[1], 3 * L, 3 * L)  # a view: the sum lands in H
         key = (self.el + torch.arange(B_, device=H.device)[:, None] * H.shape[1]).reshape(-1)
-        return flat.index_add(0, key, blocks).reshape(H.shape)
+        flat.index_add_(0, key, blocks)
+        return H
 
 
 def _landmark_value(prob: _Problem, lm: ElementQuadratic | _LandmarkTerm, u: Tensor) -> Tensor:

@@ -110,6 +110,8 @@ class _Problem:
 
     def __post_init__(self) -> None:
         H = self.quad.coupled_hessian() * (2 * self.quad.scale)
+        # kept in the precision the preconditioner is assembled in (float32 on the CPU: _Preconditioners)
+        H = H.to(torch.float32) if self.ref.device.type == "cpu" else H
         self.quad_blocks = H if H.dim() == 4 else H[None]
         from ..mesh import hermite
 
