@@ -137,3 +137,25 @@ def test_a_landmark_moved_15_mm_is_rejected_and_the_others_still_land(name, tmp_
     assert "cheilion_left" in lm["rejected"] and "cheilion_left" not in lm["names"]
     assert lm["rms_after"] <= 2.0 and len(lm["names"]) >= 5
     assert m["fit"]["converged"] and m["structures"]["host"]["customized_rms_mm"] <= 1.0
+
+
+def test_cache_write_is_atomic(tmp_path):
+    """The fetched data's one cache writer: bytes or a file object land whole, readable by all; a source that
+    fails midway leaves neither the file nor a temporary beside it."""
+    import io
+
+    out = data._cache_write(tmp_path / "sub" / "a.bin", b"abc")
+    assert out.read_bytes() == b"abc" and (out.stat().st_mode & 0o777) == 0o644
+    data._cache_write(tmp_path / "sub" / "b.bin", io.BytesIO(b"xyz" * 1000))
+    assert (tmp_path / "sub" / "b.bin").read_bytes() == b"xyz" * 1000
+
+    class Broken(io.RawIOBase):
+        def readable(self):
+            return True
+
+        def readinto(self, b):
+            raise OSError("the archive ended early")
+
+    with pytest.raises(OSError, match="ended early"):
+        data._cache_write(tmp_path / "sub" / "c.bin", Broken())
+    assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == ["a.bin", "b.bin"]
