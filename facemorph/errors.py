@@ -103,13 +103,17 @@ class ManifestError(ConfigError, FileFormatError):
     """A subjects manifest with problems: ``problems`` lists every one found, each as ``file:line: reason``.
 
     Both a :class:`ConfigError` (the manifest is the batch's input) and a :class:`FileFormatError` (it is a file
-    with lines); ``line`` is the first problem's line.
+    with lines); ``line`` is the first problem's line (read from its ``file:line:`` prefix when not given).
     """
 
     def __init__(self, path, problems: Iterable[str], line: int | None = None):
         self.path = str(path)
-        self.line = line
         self.problems = list(problems)
+        if line is None and self.problems:
+            head = self.problems[0]
+            at = head[len(self.path) + 1:].split(":", 1)[0] if head.startswith(self.path + ":") else ""
+            line = int(at) if at.isdigit() else None
+        self.line = line
         n = len(self.problems)
         shown = "; ".join(self.problems[:12]) + (f"; ... ({n - 12} more)" if n > 12 else "")
         self.reason = f"{n} problem{'s' if n != 1 else ''}: {shown}"

@@ -491,6 +491,8 @@ def _both_readers(p: Path):
         except ManifestError as exc:
             assert isinstance(exc, FileFormatError) and isinstance(exc, ConfigError) and exc.path == str(p)
             assert exc.problems and all(q.startswith(str(p)) for q in exc.problems)
+            head = exc.problems[0][len(str(p)) + 1:].split(":", 1)[0]  # the first problem's line, when it has one
+            assert exc.line == (int(head) if head.isdigit() else None)
             back = pickle.loads(pickle.dumps(exc))  # it crosses process pools whole
             assert (str(back), back.problems, back.line) == (str(exc), exc.problems, exc.line)
             return str(exc)

@@ -125,8 +125,7 @@ def read_manifest(path: str | os.PathLike, run_cfg=None) -> list[Subject]:
     if not subjects and not errors:
         errors.append(f"{p}: no subjects")
     if errors:
-        at = re.match(re.escape(str(p)) + r":(\d+):", errors[0])
-        raise ManifestError(p, errors, int(at.group(1)) if at else None)
+        raise ManifestError(p, errors)
     return subjects
 
 

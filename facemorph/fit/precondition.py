@@ -59,7 +59,7 @@ class HessianPattern:
                 key.append((pr * nf + pc).expand_as(keep)[keep])
                 val.append(c[keep])
         src_t, key_t = torch.cat(src), torch.cat(key)
-        self.coef = torch.cat(val)
+        coef_t = torch.cat(val)
         uniq, self.pair = torch.unique(key_t, return_inverse=True)
         self.rows, self.cols = uniq // max(nf, 1), uniq % max(nf, 1)
         self.K = len(uniq)
@@ -70,7 +70,9 @@ class HessianPattern:
         self.src: Tensor | None = src_t
         if len(src_t) == E * L * L and bool((src_t == torch.arange(E * L * L, device=dev)).all()):
             self.src = None
-        self.scaled = bool((self.coef != 1).any())
+        self.scaled = bool((coef_t != 1).any())
+        # the local pairs' coefficients; None where all are 1 (values() then multiplies by nothing)
+        self.coef: Tensor | None = coef_t if self.scaled else None
         # The node graph (for the band ordering): free rows' nodes.
         self.row_node = torch.as_tensor(mesh.param_node, device=dev)[free].cpu().numpy()
         self.row_label = torch.as_tensor(mesh.param_label, device=dev)[free].cpu().numpy()
@@ -86,7 +88,7 @@ class HessianPattern:
         rows = blocks.reshape(*lead, self.E, L, 3, L, 3).transpose(-3, -2).reshape(*lead, self.E * L * L, 9)
         if self.src is not None:
             rows = rows.index_select(d, self.src)
-        if self.scaled:
+        if self.coef is not None:
             rows = rows * self.coef.to(blocks)[:, None]
         out = blocks.new_zeros(*lead, self.K, 9)
         out.index_add_(d, self.pair, rows)
