@@ -483,6 +483,7 @@ _FORMERLY_DIFFERENT_MANIFESTS = {
 
 def _both_readers(p: Path):
     from facemorph.batch import read_manifest as batch_read_manifest
+    from facemorph.config import ConfigError
     from facemorph.errors import ManifestError
 
     def answer(read):
@@ -496,8 +497,6 @@ def _both_readers(p: Path):
             back = pickle.loads(pickle.dumps(exc))  # it crosses process pools whole
             assert (str(back), back.problems, back.line) == (str(exc), exc.problems, exc.line)
             return str(exc)
-
-    from facemorph.config import ConfigError
 
     return answer(pop.read_manifest), answer(batch_read_manifest)
 
