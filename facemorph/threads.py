@@ -7,7 +7,7 @@ slower than 1). ``"auto"`` therefore uses one thread unless the problem is large
 factorizations to pay for more, and never more than the cores the load leaves free. The crossover is
 measured by ``bench/fit.py --threads`` (``docs/benchmarks.md``).
 
-This module imports torch only (threadpoolctl, when installed, inside the functions that use it).
+This module imports torch only (threadpoolctl and scipy, when installed, inside the functions that use them).
 """
 
 from __future__ import annotations
@@ -68,6 +68,13 @@ def limited(n: int | None) -> Iterator[None]:
         return
     before = torch.get_num_threads()
     pool = None
+    try:
+        # threadpoolctl limits only the BLAS libraries already loaded: scipy's is loaded first, else the first
+        # fit of a process (the CLI's) would factor with all of OpenBLAS's threads, and end elsewhere in the
+        # last digits than the same fit run again.
+        import scipy.linalg  # noqa: F401
+    except ImportError:  # pragma: no cover - scipy is a dependency
+        pass
     try:
         from threadpoolctl import threadpool_limits
 

@@ -356,6 +356,30 @@ def test_threads_setting_is_applied_and_restored():
     assert torch.get_num_threads() == before
 
 
+def test_threads_limit_reaches_scipys_blas_in_a_fresh_process():
+    """The limit reaches the BLAS of scipy's banded factor although nothing had loaded scipy yet (the first
+    fit of a CLI run), and the first fit of a process is the same as the next one."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, torch, threadpoolctl\n"
+        "assert 'scipy.linalg' not in sys.modules\n"
+        "from facemorph.threads import limited\n"
+        "with limited(1):\n"
+        "    import scipy.linalg\n"
+        "    n = {i['num_threads'] for i in threadpoolctl.threadpool_info() if 'scipy' in i['filepath']}\n"
+        "from facemorph.fit import FitOptions, fit_surface\n"
+        "from facemorph.mesh.builders import shell_mesh\n"
+        "from facemorph.mesh.synthetic import make_case\n"
+        "mesh = shell_mesh((4, 3, 1)); case = make_case('sag', mesh, n_points=600, seed=5, n_attachments=10)\n"
+        "a, b = (fit_surface(mesh, case.points, FitOptions(max_outer=2), threads=1).mesh.params for _ in range(2))\n"
+        "print(sorted(n), torch.equal(a, b))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")[-2]
+    assert out == "[1] True", out
+
+
 def test_data_in_other_units_than_the_mesh_is_an_error(small):
     mesh, case = small
     with pytest.raises(MeshError, match=r"1e\+03×|1000×|units"):
