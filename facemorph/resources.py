@@ -11,12 +11,16 @@ Standard library only (the math core may import it).
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import os
+import threading
+from collections.abc import Iterator
 
 from .errors import FacemorphError, ResourceError  # ResourceError re-exported: it lived here
 
 __all__ = ["ResourceError", "BYTES_PER_POINT", "available_memory", "check_memory", "fit_memory", "mesh_memory",
-           "human"]
+           "human", "pooled_memory"]
 
 #: Peak bytes a data point costs a float64 fit (measured 6.4 KB on the shell at 2·10⁵ points; rounded up).
 BYTES_PER_POINT = 8_000
@@ -100,3 +104,65 @@ def fit_memory(n_points: int, dtype_bytes: int = 8) -> float:
 def mesh_memory(n_elements: float) -> float:
     """Bytes building and writing a mesh of ``n_elements`` elements needs (:data:`BYTES_PER_ELEMENT` each)."""
     return float(n_elements) * BYTES_PER_ELEMENT
+
+
+# ---------------------------------------------------------------------------------------------- the heap
+#: glibc's mallopt parameters, and their defaults (glibc 2.x: 128 KiB each, the mmap threshold then rising
+#: with the blocks freed).
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_GLIBC_DEFAULT = 128 * 1024
+#: In :func:`pooled_memory`: blocks up to 32 MiB (glibc's largest mmap threshold on 64-bit) come from the
+#: heap, and up to 1 GiB of freed heap is kept for reuse.
+POOL_MMAP_THRESHOLD = 32 * 1024 * 1024
+POOL_TRIM_THRESHOLD = 1 << 30
+_MALLOC_ENV = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_", "MALLOC_MMAP_MAX_")
+_pool_lock = threading.Lock()
+_pool_depth = 0
+
+
+def _glibc():
+    """The process's glibc (for ``mallopt``), or None (another C library, or not Linux)."""
+    try:
+        libc = ctypes.CDLL(None)
+        libc.gnu_get_libc_version  # noqa: B018  (only glibc has it)
+        return libc
+    except (OSError, AttributeError):
+        return None
+
+
+@contextlib.contextmanager
+def pooled_memory() -> Iterator[bool]:
+    """Keep freed memory in the process for reuse while the block runs; yields whether it could.
+
+    A fit allocates and frees the same few-megabyte tensors at every evaluation. glibc's malloc serves
+    blocks above its mmap threshold (128 KiB at first) with fresh pages from the kernel and hands them back
+    on free, so each of those tensors costs a page fault per 4 KiB and the zeroing of its pages: the
+    real-scan fit took 420,000 faults and 1.1 s of system time without it on the 2-core reference machine,
+    and 90,000 and 0.25 s with it (``docs/benchmarks.md``).
+    Inside the block blocks up to :data:`POOL_MMAP_THRESHOLD` come from the heap and up to
+    :data:`POOL_TRIM_THRESHOLD` of freed heap is kept; after the outermost block both thresholds are
+    glibc's defaults again (fixed, no longer adapted) and the kept memory is trimmed back to the kernel.
+    Nothing changes where the C library is not glibc, where ``MALLOC_*_`` variables set the allocator
+    already, or with ``FACEMORPH_POOLED_MEMORY=0``. Nested and concurrent blocks share one setting.
+    """
+    global _pool_depth
+    libc = None
+    if os.environ.get("FACEMORPH_POOLED_MEMORY", "1") != "0" and not any(v in os.environ for v in _MALLOC_ENV):
+        libc = _glibc()
+    if libc is None:
+        yield False
+        return
+    with _pool_lock:
+        if _pool_depth == 0:
+            libc.mallopt(_M_MMAP_THRESHOLD, POOL_MMAP_THRESHOLD)
+            libc.mallopt(_M_TRIM_THRESHOLD, POOL_TRIM_THRESHOLD)
+        _pool_depth += 1
+    try:
+        yield True
+    finally:
+        with _pool_lock:
+            _pool_depth -= 1
+            if _pool_depth == 0:
+                libc.mallopt(_M_TRIM_THRESHOLD, _GLIBC_DEFAULT)
+                libc.mallopt(_M_MMAP_THRESHOLD, _GLIBC_DEFAULT)
+                libc.malloc_trim(0)

@@ -380,6 +380,50 @@ def test_threads_limit_reaches_scipys_blas_in_a_fresh_process():
     assert out == "[1] True", out
 
 
+def test_pooled_memory_serves_large_blocks_from_the_heap_inside_and_restores_glibc_after(monkeypatch, small):
+    """Inside pooled_memory a 24 MB tensor comes from the heap (glibc's mmapped bytes do not grow while it
+    lives: freed, its pages stay for the next one); after the outermost block glibc's default threshold is
+    back and the same tensor is mapped afresh. Off where asked. A fit is the same with and without it."""
+    import ctypes
+
+    from facemorph import resources
+
+    libc = resources._glibc()
+    if libc is None or not hasattr(libc, "mallinfo2"):
+        pytest.skip("not glibc >= 2.33")
+
+    class Mallinfo2(ctypes.Structure):
+        _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                   "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+    libc.mallinfo2.restype = Mallinfo2
+
+    def mapped_by(n: int) -> int:  # the bytes glibc maps for a live float64 tensor of n entries
+        before = libc.mallinfo2().hblkhd
+        t = torch.ones(n, dtype=torch.float64)
+        grown = libc.mallinfo2().hblkhd - before
+        del t
+        return grown
+
+    monkeypatch.delenv("FACEMORPH_POOLED_MEMORY", raising=False)
+    for v in resources._MALLOC_ENV:
+        monkeypatch.delenv(v, raising=False)
+    with resources.pooled_memory() as on:
+        assert on
+        with resources.pooled_memory() as inner:  # nested: the outer block's setting stays after it
+            assert inner
+        assert mapped_by(3_000_000) == 0
+    assert mapped_by(3_000_000) >= 24_000_000
+    monkeypatch.setenv("FACEMORPH_POOLED_MEMORY", "0")
+    with resources.pooled_memory() as on:
+        assert not on
+        assert mapped_by(3_000_000) >= 24_000_000
+    mesh, case = small
+    off = fit_surface(mesh, case.points, FitOptions(max_outer=2)).mesh.params
+    monkeypatch.delenv("FACEMORPH_POOLED_MEMORY")
+    assert torch.equal(fit_surface(mesh, case.points, FitOptions(max_outer=2)).mesh.params, off)
+
+
 def test_data_in_other_units_than_the_mesh_is_an_error(small):
     mesh, case = small
     with pytest.raises(MeshError, match=r"1e\+03×|1000×|units"):

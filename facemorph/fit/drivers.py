@@ -138,6 +138,7 @@ def fit_surfaces(
     Raises:
         MeshError: bad input (NaN points, missing group, no usable data for a subject: named by index).
     """
+    from ..resources import pooled_memory
     from ..threads import limited, resolve
 
     opts = options or FitOptions()
@@ -156,7 +157,7 @@ def fit_surfaces(
             if _cb is not None:
                 _cb(b, rec)
     try:
-        with limited(resolve(threads, n_unknowns)):
+        with limited(resolve(threads, n_unknowns)), pooled_memory():
             rounds = FitRounds(mesh, points, opts, weights=weights, normals=normals, attachments=attachments,
                                landmarks=landmarks, truth=truth, callback=callback, initial=initial, device=device,
                                dtype=dtype, on_round=on_round, initial_projection=initial_projection)
