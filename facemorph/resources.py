@@ -123,10 +123,10 @@ _pool_depth = 0
 def _glibc():
     """The process's glibc (for ``mallopt``), or None (another C library, or not Linux)."""
     try:
-        libc = ctypes.CDLL(None)
+        libc = ctypes.CDLL(None)  # the process's own symbols (a TypeError on Windows)
         libc.gnu_get_libc_version  # noqa: B018  (only glibc has it)
         return libc
-    except (OSError, AttributeError):
+    except (OSError, AttributeError, TypeError):
         return None
 
 
