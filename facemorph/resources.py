@@ -5,6 +5,7 @@ A fit's memory grows linearly in its data points (measured with ``bench/fit.py -
 state, basis values and the autograd graph of the data term). Past what the machine can give, the fit is
 refused up front with the numbers and what to do (``scan.max_points`` or ``scan.voxel_size`` in a run
 config, ``--max-points`` on ``fit-surface``) instead of being killed by the OOM killer minutes later.
+:func:`pooled_memory` keeps the heap a fit frees for its next evaluation (glibc only).
 
 Standard library only (the math core may import it).
 """
