@@ -4,11 +4,14 @@ distance, float64 gradcheck, dense solves, and the point-to-point fit's minimum.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
 
 from facemorph import MeshError
+from facemorph.errors import ConfigError
 from facemorph.fit import FitOptions, _data_blocks, _metric, _prepare, fit_surface
 from facemorph.fit.objective import (
     gauss_newton_blocks,
@@ -219,6 +222,35 @@ def test_point_to_point_and_point_to_surface_end_at_the_same_minimum(small):
     assert surf.metrics["rms_final"] < p2p.metrics["rms_final"] < p2p.history[0]["rms"]
 
 
+def test_preconditioner_stiffening_changes_the_path_not_the_minimum(small):
+    """``preconditioner_smoothing`` adds a Sobolev stiffness to the factored Gauss–Newton Hessian only: the
+    objective is the same (its terms at any parameters are), a tightly solved fit ends at the same minimum
+    with it and without it, and without a volume term there is nothing for it to stand in for (none)."""
+    mesh, case = small
+    tight = dict(decrease_tol=1e-9, inner_tol=1e-10, max_inner=200, tol=0.0, max_outer=6)
+    runs = {ps: fit_surface(mesh, case.points, FitOptions(**tight, preconditioner_smoothing=ps),
+                            attachments=case.attachments) for ps in (0.0, 2e-3, 2e-2)}
+    base = runs[0.0]
+    for ps, r in runs.items():
+        assert r.metrics["rounds"] <= 6
+        assert r.history[-1]["objective"] == pytest.approx(base.history[-1]["objective"], rel=1e-6), ps
+        assert float((_positions(r.mesh) - _positions(base.mesh)).norm(dim=-1).max()) <= 1e-3, ps
+    # the objective's terms do not see the option; the preconditioner's blocks do (by the volume weights)
+    u = mesh.params + 0.1 * torch.randn(mesh.params.shape, generator=torch.Generator().manual_seed(3),
+                                        dtype=mesh.params.dtype)
+    probs = {ps: _prepare(mesh, [case.points], FitOptions(preconditioner_smoothing=ps), None, None,
+                          [case.attachments], None, None, None)[0] for ps in (0.0, 2e-3)}
+    a, b = probs[0.0], probs[2e-3]
+    assert float(a.quad(a.ref, u[None])) == float(b.quad(b.ref, u[None]))
+    assert a.stiffening is None and b.stiffening is not None
+    assert float((b.quad_blocks - a.quad_blocks).abs().max()) > 0
+    off = _prepare(mesh, [case.points], FitOptions(volume_local=0.0, volume_global=0.0), None, None, None, None, None,
+                   None)[0]
+    assert off.stiffening is None
+    with pytest.raises(ConfigError):
+        FitOptions(preconditioner_smoothing=-1e-3)
+
+
 def test_preconditioners_solve_the_assembled_matrix(small):
     """Banded Cholesky, SuperLU and dense Cholesky all apply H⁻¹ (to float32 precision); the assembled
     matrix equals Mᵀ blockdiag(H_e) M built from the sparse DOF matrix; node blocks give a positive map."""
@@ -383,41 +415,50 @@ def test_threads_limit_reaches_scipys_blas_in_a_fresh_process():
 def test_pooled_memory_serves_large_blocks_from_the_heap_inside_and_restores_glibc_after(monkeypatch, small):
     """Inside pooled_memory a 24 MB tensor comes from the heap (glibc's mmapped bytes do not grow while it
     lives: freed, its pages stay for the next one); after the outermost block glibc's default threshold is
-    back and the same tensor is mapped afresh. Off where asked. A fit is the same with and without it."""
-    import ctypes
+    back and the same tensor is mapped afresh. Off where asked. A fit is the same with and without it.
+    (In a fresh process: after other fits a free chunk of the heap may be large enough to serve the tensor
+    whatever the threshold, as glibc takes free chunks before it maps.)"""
+    import subprocess
+    import sys
 
     from facemorph import resources
 
     libc = resources._glibc()
     if libc is None or not hasattr(libc, "mallinfo2"):
         pytest.skip("not glibc >= 2.33")
-
-    class Mallinfo2(ctypes.Structure):
-        _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
-                                                   "fsmblks", "uordblks", "fordblks", "keepcost")]
-
-    libc.mallinfo2.restype = Mallinfo2
-
-    def mapped_by(n: int) -> int:  # the bytes glibc maps for a live float64 tensor of n entries
-        before = libc.mallinfo2().hblkhd
-        t = torch.ones(n, dtype=torch.float64)
-        grown = libc.mallinfo2().hblkhd - before
-        del t
-        return grown
-
-    monkeypatch.delenv("FACEMORPH_POOLED_MEMORY", raising=False)
-    for v in resources._MALLOC_ENV:
-        monkeypatch.delenv(v, raising=False)
-    with resources.pooled_memory() as on:
-        assert on
-        with resources.pooled_memory() as inner:  # nested: the outer block's setting stays after it
-            assert inner
-        assert mapped_by(3_000_000) == 0
-    assert mapped_by(3_000_000) >= 24_000_000
+    code = (
+        "import ctypes, os, torch\n"
+        "from facemorph import resources\n"
+        "libc = resources._glibc()\n"
+        "class M(ctypes.Structure):\n"
+        "    _fields_ = [(n, ctypes.c_size_t) for n in ('arena', 'ordblks', 'smblks', 'hblks', 'hblkhd', 'usmblks',"
+        " 'fsmblks', 'uordblks', 'fordblks', 'keepcost')]\n"
+        "libc.mallinfo2.restype = M\n"
+        "def mapped_by(n):\n"
+        "    before = libc.mallinfo2().hblkhd\n"
+        "    t = torch.ones(n, dtype=torch.float64)\n"
+        "    grown = libc.mallinfo2().hblkhd - before\n"
+        "    del t\n"
+        "    return grown\n"
+        "out = []\n"
+        "with resources.pooled_memory() as on:\n"
+        "    with resources.pooled_memory() as inner:\n"
+        "        pass\n"
+        "    out += [on, inner, mapped_by(3_000_000)]\n"
+        "out.append(mapped_by(3_000_000))\n"
+        "os.environ['FACEMORPH_POOLED_MEMORY'] = '0'\n"
+        "with resources.pooled_memory() as on:\n"
+        "    out += [on, mapped_by(3_000_000)]\n"
+        "print(out)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "FACEMORPH_POOLED_MEMORY" and k not in resources._MALLOC_ENV}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    on, inner, inside, after, on_off, off_mapped = eval(res.stdout.strip().splitlines()[-1])
+    assert on and inner  # nested: the outer block's setting stays after the inner one
+    assert inside == 0
+    assert after >= 24_000_000
+    assert not on_off and off_mapped >= 24_000_000
     monkeypatch.setenv("FACEMORPH_POOLED_MEMORY", "0")
-    with resources.pooled_memory() as on:
-        assert not on
-        assert mapped_by(3_000_000) >= 24_000_000
     mesh, case = small
     off = fit_surface(mesh, case.points, FitOptions(max_outer=2)).mesh.params
     monkeypatch.delenv("FACEMORPH_POOLED_MEMORY")

@@ -98,6 +98,8 @@ class _Problem:
     k_local: float
     k_global: float
     gn_reference: tuple[Tensor, Tensor, Tensor]  # reference Jacobians at the Gauss–Newton blocks' rule
+    # the preconditioner's own stiffness (opts.preconditioner_smoothing), in no objective term
+    stiffening: ElementQuadratic | None = None
     selected: Tensor | None = None  # (B, N) the points in use and their weights (_select), set by fit_surfaces
     lm: tuple | None = None  # landmarks (elements (B, K), xi (B, K, 3), targets (B, K, 3), data counts (B, K))
     edge_counts: tuple | None = None  # kept / excluded points beyond the free edge (B,) each
@@ -110,6 +112,8 @@ class _Problem:
 
     def __post_init__(self) -> None:
         H = self.quad.coupled_hessian() * (2 * self.quad.scale)
+        if self.stiffening is not None:
+            H = H + self.stiffening.coupled_hessian() * (2 * self.stiffening.scale)
         # kept in the precision the preconditioner is assembled in (float32 on the CPU: _Preconditioners)
         H = H.to(torch.float32) if self.ref.device.type == "cpu" else H
         self.quad_blocks = H if H.dim() == 4 else H[None]
@@ -261,9 +265,11 @@ def _prepare(mesh, points, opts, weights, normals, attachments, initial, device,
     quad = smooth if attach is None else attach + ElementQuadratic(smooth.H[None], smooth.b[None], smooth.c[None],
                                                                    dofs=live)
     kv = ell**2 if rel else 1.0
+    ps = opts.preconditioner_smoothing * (opts.volume_local + opts.volume_global)  # units as volume_smoothing's
+    stiff = volume_smoothing_term(ref, ps, ps, dofs=live, length=ell if rel else None) if ps else None
     prob = _Problem(opts, ref, pts, base_w, nrm, n_pts, faces, free, u0, live, J0, gw, V0, quad, attach, smooth,
                     _pattern(ref, free, live), ell, opts.volume_local * kv, opts.volume_global * kv,
-                    reference_jacobians(ref, GN_ORDER))
+                    reference_jacobians(ref, GN_ORDER), stiff)
     return prob, u_start
 
 
