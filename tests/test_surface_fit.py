@@ -247,6 +247,11 @@ def test_preconditioner_stiffening_changes_the_path_not_the_minimum(small):
     off = _prepare(mesh, [case.points], FitOptions(volume_local=0.0, volume_global=0.0), None, None, None, None, None,
                    None)[0]
     assert off.stiffening is None
+    # the same stiffening whatever the smoothing units, for the same volume weight (mm²)
+    xi = _prepare(mesh, [case.points], FitOptions(smoothing_units="xi", volume_local=0.5 * b.length**2), None, None,
+                  None, None, None, None)[0]
+    assert xi.k_local == pytest.approx(b.k_local, rel=1e-12)
+    assert torch.allclose(xi.stiffening.H, b.stiffening.H, rtol=1e-10, atol=0)
     with pytest.raises(ConfigError):
         FitOptions(preconditioner_smoothing=-1e-3)
 

@@ -70,10 +70,11 @@ class FitOptions:
     check_samples: int = 6  # per-direction samples for the inverted-element check
     preconditioner: str = "auto"  # auto | banded | sparse | dense | node (facemorph.fit.precondition)
     # The preconditioner's own Sobolev stiffness over the volume (α = β), as a fraction of the volume weights
-    # (volume_local + volume_global): added to the Gauss–Newton Hessian the preconditioner factors, not to the
-    # objective, so it changes the path and not the minimum. It stands in for the curvature that the volume
-    # term's second-order part, 2k (J/J₀ − 1) ∂²J, gives the modes Gauss–Newton sees as free (deep cross
-    # derivatives); none without a volume term. Measured on the family: docs/design.md, "The solver".
+    # (volume_local + volume_global; in the relative form whatever smoothing_units say): added to the
+    # Gauss–Newton Hessian the preconditioner factors, not to the objective, so it changes the path and not
+    # the minimum. It stands in for the curvature that the volume term's second-order part, 2k (J/J₀ − 1) ∂²J,
+    # gives the modes Gauss–Newton sees as free (deep cross derivatives); none without a volume term.
+    # Measured on the family: docs/design.md, "The solver".
     preconditioner_smoothing: float = 2e-3
 
     def __post_init__(self) -> None:

@@ -265,8 +265,10 @@ def _prepare(mesh, points, opts, weights, normals, attachments, initial, device,
     quad = smooth if attach is None else attach + ElementQuadratic(smooth.H[None], smooth.b[None], smooth.c[None],
                                                                    dofs=live)
     kv = ell**2 if rel else 1.0
-    ps = opts.preconditioner_smoothing * (opts.volume_local + opts.volume_global)  # units as volume_smoothing's
-    stiff = volume_smoothing_term(ref, ps, ps, dofs=live, length=ell if rel else None) if ps else None
+    # The stiffening in the dimensionless (relative) form whatever smoothing_units say: a fraction of the
+    # volume terms' weights (mm²: × ℓ² when relative, as given when "xi"), per ℓ².
+    ps = opts.preconditioner_smoothing * (opts.volume_local + opts.volume_global) * (kv / ell**2)
+    stiff = volume_smoothing_term(ref, ps, ps, dofs=live, length=ell) if ps else None
     prob = _Problem(opts, ref, pts, base_w, nrm, n_pts, faces, free, u0, live, J0, gw, V0, quad, attach, smooth,
                     _pattern(ref, free, live), ell, opts.volume_local * kv, opts.volume_global * kv,
                     reference_jacobians(ref, GN_ORDER), stiff)
