@@ -423,6 +423,7 @@ def test_pooled_memory_serves_large_blocks_from_the_heap_inside_and_restores_gli
     back and the same tensor is mapped afresh. Off where asked. A fit is the same with and without it.
     (In a fresh process: after other fits a free chunk of the heap may be large enough to serve the tensor
     whatever the threshold, as glibc takes free chunks before it maps.)"""
+    import json
     import subprocess
     import sys
 
@@ -432,7 +433,7 @@ def test_pooled_memory_serves_large_blocks_from_the_heap_inside_and_restores_gli
     if libc is None or not hasattr(libc, "mallinfo2"):
         pytest.skip("not glibc >= 2.33")
     code = (
-        "import ctypes, os, torch\n"
+        "import ctypes, json, os, torch\n"
         "from facemorph import resources\n"
         "libc = resources._glibc()\n"
         "class M(ctypes.Structure):\n"
@@ -454,11 +455,11 @@ def test_pooled_memory_serves_large_blocks_from_the_heap_inside_and_restores_gli
         "os.environ['FACEMORPH_POOLED_MEMORY'] = '0'\n"
         "with resources.pooled_memory() as on:\n"
         "    out += [on, mapped_by(3_000_000)]\n"
-        "print(out)\n"
+        "print(json.dumps(out))\n"
     )
     env = {k: v for k, v in os.environ.items() if k != "FACEMORPH_POOLED_MEMORY" and k not in resources._MALLOC_ENV}
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
-    on, inner, inside, after, on_off, off_mapped = eval(res.stdout.strip().splitlines()[-1])
+    on, inner, inside, after, on_off, off_mapped = json.loads(res.stdout.strip().splitlines()[-1])
     assert on and inner  # nested: the outer block's setting stays after the inner one
     assert inside == 0
     assert after >= 24_000_000
