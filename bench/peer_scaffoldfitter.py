@@ -52,7 +52,8 @@ scaffoldfitter settings (``SF_SETTINGS``; chosen by the sweep ``--sweep`` reruns
 facemorph settings (``FM_OPTIONS``; anything not listed is the :class:`~facemorph.fit.FitOptions` default):
     ``exclude_boundary=False``: the data span the skin patch exactly, so points whose closest point is on its
     edge are real data (noise pushes them beyond); excluding them lost 21 points and 0.03 mm material RMS.
-    ``tol=1e-3``: stop when the data RMS changes by < 0.1 % between ICP rounds (2 rounds here).
+    ``tol=1e-3``: stop when the data RMS changes, or another round is predicted to change it, by < 0.1 %
+    (2 rounds when the rule was the change alone; since the prediction, 1).
     ``sliding=0.3``: a point-to-point data term anchors each point to the material point it projected to,
     so ICP creeps (a mesh edge grows towards the ~20 points beyond it a fraction of the way per round: 15
     point-to-point rounds still gained); with the tangential residual weighted by 0.3² (points beyond the
@@ -67,7 +68,9 @@ facemorph settings (``FM_OPTIONS``; anything not listed is the :class:`~facemorp
     surface is free here and neither data nor the volume term fix its sliding; scaffoldfitter's strain
     penalty acts over the volume likewise) and the dense Cholesky preconditioner (840 unknowns).
 
-Measured here (2 cores, load ≈ 0.9, the timed runs interleaved; docs/benchmarks.md), commit 891d684:
+Measured 2026-12-22 (Intel Xeon, 2 cores, load 0.9; docs/benchmarks.md), commit 5ba4563: facemorph 0.227 s,
+1 round, 4 evaluations, data RMS 0.20126 mm (0.015 % above scaffoldfitter's), volume −0.0012 %, material RMS
+0.041 mm; scaffoldfitter 9.88 s: 43.5×. The first run, commit 891d684:
     facemorph 0.278 s wall / 0.278 s CPU, best of 12 (slowest 0.305 s; 2 ICP rounds, 6 L-BFGS evaluations),
     data RMS 0.20119 mm, volume −0.00006 %, material RMS 0.044 mm; scaffoldfitter (3 iterations) 6.84 s,
     0.20123 mm, −0.17 %, 0.099 mm; scaffoldfitter (1 iteration) 2.34 s, 0.20129 mm, +0.10 %, 0.094 mm;
