@@ -238,18 +238,16 @@ def test_preconditioner_stiffening_changes_the_path_not_the_minimum(small):
     # the objective's terms do not see the option; the preconditioner's blocks do (by the volume weights)
     u = mesh.params + 0.1 * torch.randn(mesh.params.shape, generator=torch.Generator().manual_seed(3),
                                         dtype=mesh.params.dtype)
-    probs = {ps: _prepare(mesh, [case.points], FitOptions(preconditioner_smoothing=ps), None, None,
-                          [case.attachments], None, None, None)[0] for ps in (0.0, 2e-3)}
-    a, b = probs[0.0], probs[2e-3]
+    def prob(attachments=None, **kw):  # the fit's fixed set-up for these options
+        return _prepare(mesh, [case.points], FitOptions(**kw), None, None, attachments, None, None, None)[0]
+
+    a, b = (prob([case.attachments], preconditioner_smoothing=ps) for ps in (0.0, 2e-3))
     assert float(a.quad(a.ref, u[None])) == float(b.quad(b.ref, u[None]))
     assert a.stiffening is None and b.stiffening is not None
     assert float((b.quad_blocks - a.quad_blocks).abs().max()) > 0
-    off = _prepare(mesh, [case.points], FitOptions(volume_local=0.0, volume_global=0.0), None, None, None, None, None,
-                   None)[0]
-    assert off.stiffening is None
+    assert prob(volume_local=0.0, volume_global=0.0).stiffening is None
     # the same stiffening whatever the smoothing units, for the same volume weight (mm²)
-    xi = _prepare(mesh, [case.points], FitOptions(smoothing_units="xi", volume_local=0.5 * b.length**2), None, None,
-                  None, None, None, None)[0]
+    xi = prob(smoothing_units="xi", volume_local=0.5 * b.length**2)
     assert xi.k_local == pytest.approx(b.k_local, rel=1e-12)
     assert torch.allclose(xi.stiffening.H, b.stiffening.H, rtol=1e-10, atol=0)
     with pytest.raises(ConfigError):
